@@ -1,0 +1,63 @@
+# The two commands of the README. Each one does its own set-up on a fresh machine.
+#   make demo   synthetic recording -> every stage that exists -> report of what was made
+#   make test   lint, type-check and the test suite
+# Variables a user may override:
+#   PYTHON       interpreter used to create .venv (>= 3.10)
+#   TORCH_SPEC   torch requirement installed first, so that pip does not pull a multi-GB CUDA build on a CPU
+#                machine (e.g. TORCH_SPEC="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu124")
+#   OPEN3D_SPEC  which open3d wheel (open3d-cpu is ~310 MB; open3d is the ~900 MB CUDA build)
+#   DEMO_OUT     where `make demo` writes
+PYTHON ?= python3
+TORCH_SPEC ?= torch==2.13.0
+OPEN3D_SPEC ?= open3d-cpu==0.20.0
+VENV ?= .venv
+DEMO_OUT ?= demo_out
+PYTEST_ARGS ?=
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test lint typecheck pytest setup system-deps schemas bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@$(MAKE) --no-print-directory system-deps
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet $(TORCH_SPEC)
+	$(BIN)/python -m pip install --quiet $(OPEN3D_SPEC)
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	@touch $(STAMP)
+
+# open3d's wheel links against the system library libusb-1.0; install it when it is missing.
+system-deps:
+	@if ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then :; else \
+	  echo "setup: libusb-1.0 (needed by open3d) is missing; installing it with apt-get"; \
+	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO="sudo"; \
+	  if command -v apt-get >/dev/null 2>&1; then \
+	    $$SUDO apt-get update -qq && $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null \
+	      && echo "setup: installed libusb-1.0-0"; \
+	  else echo "setup: no apt-get here: install libusb-1.0 with your package manager (open3d will not import)"; exit 1; fi; \
+	fi
+
+demo: $(STAMP)
+	$(BIN)/dynarend demo --out $(DEMO_OUT) --overwrite
+
+test: $(STAMP)
+	$(BIN)/ruff check dynarend_data cli tests benchmarks
+	$(BIN)/mypy
+	$(BIN)/python -m pytest -n 2 $(PYTEST_ARGS)
+
+lint: $(STAMP)
+	$(BIN)/ruff check dynarend_data cli tests benchmarks
+	$(BIN)/ruff format --check dynarend_data cli tests benchmarks
+	$(BIN)/mypy
+
+schemas: $(STAMP)
+	$(BIN)/python -m dynarend_data.formats.schemas --write schemas
+
+bench: $(STAMP)
+	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .mypy_cache .ruff_cache

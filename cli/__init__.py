@@ -1,0 +1,1 @@
+"""The ``dynarend`` command (import name ``dynarend_cli``): argument parsing and dispatch only."""

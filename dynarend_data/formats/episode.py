@@ -1,0 +1,72 @@
+"""``DATASET/episodes/<id>/episode.json``: what one episode holds and how to read its Zarr store."""
+
+from __future__ import annotations
+
+from pydantic import Field, model_validator
+
+from dynarend_data.formats.base import Frozen, Manifest
+from dynarend_data.formats.common import CameraCalibration, Transform
+
+
+class EpisodeCamera(Frozen):
+    """A camera of the episode.
+
+    Fixed cameras have ``T_base_cam``; moving ones (a wrist camera) store per-frame poses in the Zarr store under
+    ``poses_key`` and leave ``T_base_cam`` null.
+    """
+
+    calibration: CameraCalibration
+    T_base_cam: Transform | None = None
+    poses_key: str | None = Field(None, description="Zarr array (T, 4, 4) of per-frame T_base_cam")
+    depth_scale: float = Field(0.001, gt=0, description="metres per depth unit in the uint16 depth array")
+    rgb_key: str
+    depth_key: str | None = None
+
+    @model_validator(mode="after")
+    def _pose(self) -> EpisodeCamera:
+        if (self.T_base_cam is None) == (self.poses_key is None):
+            raise ValueError("expected exactly one of T_base_cam (fixed camera) or poses_key (moving camera)")
+        return self
+
+
+class StreamSync(Frozen):
+    """How one stream was synchronised to the episode's frame times."""
+
+    kept: int = Field(ge=0)
+    dropped: int = Field(ge=0)
+    max_offset_ms: float = Field(ge=0)
+    clock_offset_ms: float = Field(0.0, description="offset estimated and removed before matching")
+
+
+class EpisodeSource(Frozen):
+    """Where the episode came from."""
+
+    path: str
+    sha256: str
+    kind: str = Field(description="ros1 | ros2 | mcap | rlbench | synthetic")
+
+
+class EpisodeRobot(Frozen):
+    """The robot's description."""
+
+    joint_names: list[str]
+    base_frame: str = "base"
+    ee_frame: str = "ee"
+
+
+class EpisodeManifest(Manifest):
+    """Instruction, source, timing, cameras, robot and the sync report of one episode."""
+
+    FORMAT = "dynarend.episode"
+    VERSION = 1
+    FILENAME = "episode.json"
+
+    id: str
+    instruction: str = ""
+    source: EpisodeSource
+    frame_rate_hz: float = Field(gt=0)
+    frame_count: int = Field(ge=0)
+    cameras: dict[str, EpisodeCamera]
+    robot: EpisodeRobot
+    sync: dict[str, StreamSync] = Field(default_factory=dict)
+    store: str = Field("episode.zarr", description="Zarr v3 store beside this file")

@@ -1,0 +1,31 @@
+"""``RECORDS/index.json``: the shards of a records folder, written last."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from dynarend_data.formats.base import Frozen, Manifest
+
+
+class ShardEntry(Frozen):
+    """One WebDataset tar shard."""
+
+    name: str = Field(pattern=r"^shard-\d{6}\.tar$")
+    samples: int = Field(ge=0)
+    bytes: int = Field(ge=0)
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+
+
+class RecordsIndex(Manifest):
+    """Per shard sample count, bytes and sha256, and what the records were built from."""
+
+    FORMAT = "dynarend.records_index"
+    VERSION = 1
+    FILENAME = "index.json"
+
+    dataset_hash: str
+    config_hash: str
+    sample_layout_version: int = Field(1, ge=1)
+    shards: list[ShardEntry]
+    total_samples: int = Field(ge=0)
+    bytes_per_sample: float = Field(ge=0)
