@@ -29,7 +29,7 @@ from dynarend_data.synthetic.types import (
 NS = 1_000_000_000
 WORKSPACE_TARGET = np.array([0.2, 0.0, 0.78])
 _CAMERA_EYES = {
-    "front": np.array([1.25, 0.0, 1.4]),
+    "front": np.array([0.98, 0.0, 1.32]),
     "left_shoulder": np.array([-0.35, 0.6, 1.5]),
     "right_shoulder": np.array([-0.35, -0.6, 1.5]),
     "overhead": np.array([0.25, 0.0, 1.85]),
@@ -82,7 +82,7 @@ class SyntheticEpisode:
                 cams.append(CameraSpec(name, K, _fixed_pose(name), None, cfg.camera_rate_hz, 0.01, cfg.depth_far_m))
         self.cameras: tuple[CameraSpec, ...] = tuple(cams)
         offsets = cfg.realism.clock_offset_ms
-        clock = {c.name: int(round((offsets[i] if i < len(offsets) else 0.0) * 1e6)) for i, c in enumerate(cams)}
+        clock = {c.name: round((offsets[i] if i < len(offsets) else 0.0) * 1e6) for i, c in enumerate(cams)}
         self._raycaster = Raycaster()
         pick = self.scene.pick.name.replace("_", " ")
         place = self.scene.place.name.replace("_", " ")
@@ -98,9 +98,9 @@ class SyntheticEpisode:
     # ----------------------------------------------------------------------------------------------- robot state
     def _events(self) -> tuple[KeyframeEvent, ...]:
         s = self.script
-        ev = [KeyframeEvent(int(round(t * NS)), "stop") for t in s.dwell_starts]
-        ev += [KeyframeEvent(int(round(s.t_close * NS)), "gripper"), KeyframeEvent(int(round(s.t_open * NS)), "gripper")]
-        ev.append(KeyframeEvent(int(round(self.config.duration_s * NS)), "end"))
+        ev = [KeyframeEvent(round(t * NS), "stop") for t in s.dwell_starts]
+        ev += [KeyframeEvent(round(s.t_close * NS), "gripper"), KeyframeEvent(round(s.t_open * NS), "gripper")]
+        ev.append(KeyframeEvent(round(self.config.duration_s * NS), "end"))
         return tuple(sorted(ev, key=lambda e: e.t_ns))
 
     def robot_state_at(self, t_true_ns: int) -> dict[str, np.ndarray]:
@@ -121,7 +121,7 @@ class SyntheticEpisode:
         }
 
     @cached_property
-    def robot(self) -> RobotTrajectory:  # type: ignore[override]
+    def robot(self) -> RobotTrajectory:
         """Robot state on the robot clock at ``robot_rate_hz``, from t = 0 to the episode's end."""
         n = int(np.floor(self.config.duration_s * self.config.robot_rate_hz + 1e-9)) + 1
         t_ns = np.round(np.arange(n) * (NS / self.config.robot_rate_hz)).astype(np.int64)
@@ -174,7 +174,7 @@ class SyntheticEpisode:
         cache = self.__dict__.setdefault("_ray_cache", {})
         if intrinsics not in cache:
             cache[intrinsics] = intrinsics.pixel_rays()
-        return cache[intrinsics]  # type: ignore[no-any-return]
+        return cache[intrinsics]
 
     # ------------------------------------------------------------------------------------------------ recording
     @cached_property
@@ -190,7 +190,7 @@ class SyntheticEpisode:
             jitter[0] = max(jitter[0], 0.0)
             drops = rng.random(n) < real.drop_rate
             drops[0] = drops[-1] = False
-            end_ns = int(round(cfg.duration_s * NS))
+            end_ns = round(cfg.duration_s * NS)
             for k in range(n):
                 if drops[k]:
                     continue
@@ -240,7 +240,8 @@ def apply_depth_realism(depth: np.ndarray, cfg: SynthConfig, camera_index: int, 
         H, W = out.shape
         coarse = rng.random((max(H // 12, 2), max(W // 12, 2))).astype(np.float32)
         field = cv2.resize(coarse, (W, H), interpolation=cv2.INTER_CUBIC)
-        out[field < np.quantile(field, real.depth_hole_fraction)] = 0.0
+        if valid.any():
+            out[field < np.quantile(field[valid], real.depth_hole_fraction)] = 0.0
     if real.depth_edge_holes:
         import cv2
 

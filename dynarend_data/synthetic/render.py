@@ -72,29 +72,29 @@ class Raycaster:
         for i, obj in enumerate(objects):
             verts, tris = self._mesh(obj.prim)
             v_base = (verts.astype(np.float64) @ obj.T_base_obj[:3, :3].T + obj.T_base_obj[:3, 3]).astype(np.float32)
-            gid = scene.add_triangles(o3d.core.Tensor(v_base), o3d.core.Tensor(tris))
+            gid = scene.add_triangles(o3d.core.Tensor.from_numpy(v_base), o3d.core.Tensor.from_numpy(tris))
             geometry_to_index[int(gid)] = i
         R, t = T_base_cam[:3, :3], T_base_cam[:3, 3]
         dirs = rays_cam.reshape(-1, 3) @ R.T
         rays = np.empty((H * W, 6), dtype=np.float32)
         rays[:, :3] = t
         rays[:, 3:] = dirs
-        hit = scene.cast_rays(o3d.core.Tensor(rays))
+        hit = scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
         t_hit = hit["t_hit"].numpy()
         gids = hit["geometry_ids"].numpy().astype(np.int64)
-        normals = hit["primitive_normals"].numpy().astype(np.float64)
+        normals = hit["primitive_normals"].numpy()
         valid = np.isfinite(t_hit) & (t_hit <= far) & (t_hit > 0)
         depth = np.where(valid, t_hit, 0.0).astype(np.float32)
         rgb = np.zeros((H * W, 3), dtype=np.uint8)
         oid = np.zeros(H * W, dtype=np.int32)
-        p_base = rays[:, :3].astype(np.float64) + dirs * t_hit[:, None].astype(np.float64)
-        for gid, i in geometry_to_index.items():
-            sel = valid & (gids == gid)
-            if not sel.any():
-                continue
-            obj = objects[i]
-            T_obj_base_R = obj.T_base_obj[:3, :3].T
-            p_obj = (p_base[sel] - obj.T_base_obj[:3, 3]) @ T_obj_base_R.T
+        idx = np.flatnonzero(valid)
+        order = np.argsort(gids[idx], kind="stable")
+        idx = idx[order]
+        present, starts = np.unique(gids[idx], return_index=True)
+        for gid, sel in zip(present, np.split(idx, starts[1:])):
+            obj = objects[geometry_to_index[int(gid)]]
+            p_base = t + dirs[sel] * t_hit[sel, None].astype(np.float64)
+            p_obj = (p_base - obj.T_base_obj[:3, 3]) @ obj.T_base_obj[:3, :3]
             rgb[sel] = shade(texture_color(obj.prim, p_obj), normals[sel])
             oid[sel] = obj.prim.object_id
         return RenderResult(rgb.reshape(H, W, 3), depth.reshape(H, W), oid.reshape(H, W))

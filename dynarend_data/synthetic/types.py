@@ -1,5 +1,6 @@
-"""The in-memory synthetic episode: what the scene, the robot script and the renderer produce, and what the
-writers (ROS1, ROS2, MCAP, RLBench) serialise.
+"""The in-memory synthetic episode: what the generator produces and the writers serialise.
+
+The writers (ROS1, ROS2, MCAP, RLBench) read only what is declared here.
 
 Conventions: ``T_a_b`` maps coordinates in frame b into frame a; cameras are OpenCV (x right, y down, z forward);
 quaternions are ``xyzw``; depth is z-depth in metres, 0 = no measurement; times are integer nanoseconds.
@@ -135,9 +136,20 @@ class EpisodeMeta:
 class SyntheticEpisodeLike(Protocol):
     """What the writers need from a synthetic episode. Frames are rendered lazily, in time order."""
 
-    meta: EpisodeMeta
-    cameras: tuple[CameraSpec, ...]
-    robot: RobotTrajectory
+    @property
+    def meta(self) -> EpisodeMeta:
+        """What the episode is."""
+        ...
+
+    @property
+    def cameras(self) -> tuple[CameraSpec, ...]:
+        """The cameras, fixed ones first."""
+        ...
+
+    @property
+    def robot(self) -> RobotTrajectory:
+        """Robot state at the robot rate."""
+        ...
 
     def camera_frames(self) -> Iterator[CameraFrame]:
         """Yield every recorded frame of every camera, ordered by ``t_ns`` (ties by camera order)."""

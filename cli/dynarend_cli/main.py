@@ -1,0 +1,69 @@
+"""The ``dynarend`` command: parse argv once, dispatch to a stage function, map errors to exit codes.
+
+Exit codes: 0 done, 1 an error in the input or the run (``error: ...`` on stderr), 2 wrong usage. Heavy libraries
+are imported only inside the command that needs them, so ``dynarend --help`` is instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+from dynarend_cli import commands
+
+COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
+    "demo": ("synthetic recording -> every stage that exists, and a report of what was made", commands.add_demo,
+             commands.run_demo),
+    "synth": ("write synthetic recordings with ground truth (ROS1, ROS2, MCAP, RLBench)", commands.add_synth,
+              commands.run_synth),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every command."""
+    from dynarend_data import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="dynarend",
+        description="Robot recordings -> calibrated episodes, keyframes, fused clouds, novel-view targets, records.",
+    )
+    parser.add_argument("--version", action="version", version=f"dynarend-data {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (help_text, add, _) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors")
+        add(p)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``dynarend`` with ``argv`` (default ``sys.argv[1:]``) and return the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 2
+    from dynarend_data.errors import DynarendError
+
+    try:
+        return COMMANDS[args.command][2](args)
+    except DynarendError as err:
+        if args.debug:
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:  # a bug, not bad input: say so, keep the traceback behind --debug
+        if args.debug:
+            raise
+        print(f"error: internal error {type(err).__name__}: {err} (rerun with --debug for the traceback, and "
+              f"please report it)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

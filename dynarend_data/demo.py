@@ -1,0 +1,61 @@
+"""``dynarend demo``: run every stage that exists on a small synthetic recording and report what it made.
+
+Stages join the demo as they land; it must stay under 5 minutes on a 2-core CPU machine after set-up.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dynarend_data.errors import DynarendError
+
+
+@dataclass
+class DemoReport:
+    """What the demo wrote: (description, path) pairs in the order made."""
+
+    out: Path
+    seconds: float = 0.0
+    outputs: list[tuple[str, Path]] = field(default_factory=list)
+
+
+def run_demo(out: Path, *, overwrite: bool = False, log: Callable[[str], None] = print) -> DemoReport:
+    """Synthesize a 10 s, 2 fixed + 1 wrist camera episode as a ROS2 (mcap) bag and preview its keyframes."""
+    from dynarend_data.synthetic.config import SynthConfig
+    from dynarend_data.synthetic.episode import generate_episode
+    from dynarend_data.synthetic.run import synthesize
+    from dynarend_data.viz import colorize_depth, grid, label, save_png
+
+    out = Path(out)
+    if out.exists():
+        if not overwrite:
+            raise DynarendError(f"{out} exists: pass --overwrite or choose another --out")
+        shutil.rmtree(out)
+    t0 = time.perf_counter()
+    report = DemoReport(out=out)
+    cfg = SynthConfig(seed=0, duration_s=10.0, width=320, height=240, num_cameras=2, wrist_camera=True)
+
+    log("[1/2] synth: a 10 s pick-and-place, 2 fixed cameras + 1 wrist camera, 320x240 @ 30 Hz, as a ROS2 mcap bag")
+    synth = synthesize([cfg], out / "recordings", "ros2-mcap")
+    item = synth.episodes[0]
+    report.outputs += [("ROS2 bag (mcap storage)", item.recording), ("ground truth", item.ground_truth)]
+
+    log("[2/2] preview: every camera at each true keyframe (RGB and depth)")
+    episode = generate_episode(cfg)
+    rows = []
+    for ev in episode.meta.keyframe_events:
+        frames = episode.frames_at(ev.t_ns)
+        row = []
+        for name, fr in frames.items():
+            row.append(label(fr.rgb, f"{name} t={ev.t_ns / 1e9:.2f}s {ev.kind}"))
+            row.append(colorize_depth(fr.depth_m))
+        rows.append(row)
+    png = out / "preview" / "keyframes.png"
+    save_png(png, grid(rows))
+    report.outputs.append(("keyframe preview (PNG)", png))
+    report.seconds = time.perf_counter() - t0
+    return report

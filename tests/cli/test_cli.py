@@ -1,0 +1,100 @@
+import json
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+from dynarend_cli.main import main
+
+DYNAREND = [sys.executable, "-m", "dynarend_cli"]
+SMALL = ["--duration", "3", "--width", "64", "--height", "48", "--rate", "10", "--robot-rate", "20"]
+
+
+def run(*args, **kw):
+    env = {**os.environ, "CI": "1"}
+    return subprocess.run([*DYNAREND, *args], capture_output=True, text=True, env=env, timeout=300, **kw)
+
+
+def test_help_is_fast_and_imports_nothing_heavy():
+    code = ("import sys, time; t = time.perf_counter(); from dynarend_cli.main import main\n"
+            "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "heavy = [m for m in ('torch', 'open3d', 'cv2', 'rosbags', 'transformers', 'zarr') if m in sys.modules]\n"
+            "print(heavy, time.perf_counter() - t, file=sys.stderr)")
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    wall = time.perf_counter() - t0
+    heavy, seconds = out.stderr.strip().rsplit("] ", 1)
+    assert heavy == "[", f"--help imported {heavy}]"
+    assert float(seconds) < 0.5
+    assert wall < 1.0 + 1.0  # interpreter start-up included, with slack for a loaded CI machine
+    assert "synth" in out.stdout and "demo" in out.stdout
+    for sub in ("synth", "demo"):
+        r = run(sub, "--help")
+        assert r.returncode == 0 and "usage: dynarend" in r.stdout
+
+
+def test_usage_errors_exit_2():
+    r = run("synth")
+    assert r.returncode == 2 and "usage:" in r.stderr
+    r = run("synth", "out", "--format", "hdf5")
+    assert r.returncode == 2 and "invalid choice: 'hdf5'" in r.stderr
+    r = run("no-such-command")
+    assert r.returncode == 2
+    assert main([]) == 2
+
+
+def test_input_errors_exit_1_without_traceback(tmp_path):
+    out = tmp_path / "exists"
+    out.mkdir()
+    r = run("synth", str(out), "--format", "ros1", *SMALL)
+    assert r.returncode == 1
+    assert r.stderr.startswith("error: ") and str(out) in r.stderr and "--overwrite" in r.stderr
+    assert "Traceback" not in r.stderr
+    r = run("--debug", "synth", str(out), "--format", "ros1", *SMALL)
+    assert r.returncode == 1 and "Traceback" in r.stderr and "SynthError" in r.stderr
+    r = run("synth", str(tmp_path / "x"), "--format", "ros1", "--duration", "0.5")
+    assert r.returncode == 1 and "duration_s" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "ros2-sqlite", "ros2-mcap", "mcap", "rlbench"])
+def test_synth_every_format(tmp_path, fmt):
+    out = tmp_path / "rec"
+    r = run("synth", str(out), "--format", fmt, "--episodes", "2", "--seed", "4", *SMALL)
+    assert r.returncode == 0, r.stderr
+    gts = sorted((out / "ground_truth").glob("*.json"))
+    assert [p.stem for p in gts] == ["synth_0004", "synth_0005"]
+    assert json.loads(gts[0].read_text())["format"] == "dynarend.synthetic_ground_truth"
+    expected = {
+        "ros1": ["synth_0004.bag", "synth_0005.bag"],
+        "ros2-sqlite": ["synth_0004", "synth_0005"],
+        "ros2-mcap": ["synth_0004", "synth_0005"],
+        "mcap": ["synth_0004.mcap", "synth_0005.mcap"],
+        "rlbench": ["pick_and_place_synthetic"],
+    }[fmt]
+    assert sorted(p.name for p in out.iterdir() if p.name != "ground_truth") == expected
+    if fmt == "rlbench":
+        eps = sorted(p.name for p in (out / "pick_and_place_synthetic/variation0/episodes").iterdir())
+        assert eps == ["episode0", "episode1"]
+    else:
+        from rosbags.highlevel import AnyReader
+
+        with AnyReader([out / expected[0]]) as reader:
+            topics = {c.topic for c in reader.connections}
+            assert {"/front/color/image_raw", "/joint_states", "/tf_static"} <= topics
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "temporary output left behind"
+
+
+def test_demo_runs_and_reports(tmp_path):
+    out = tmp_path / "demo"
+    t0 = time.perf_counter()
+    r = run("demo", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert time.perf_counter() - t0 < 300
+    assert "demo finished" in r.stdout
+    png = out / "preview" / "keyframes.png"
+    assert png.stat().st_size > 10_000
+    assert str(png) in r.stdout
+    r = run("demo", "--out", str(out))
+    assert r.returncode == 1 and "--overwrite" in r.stderr
