@@ -35,6 +35,7 @@ __all__ = [
     "DistortionModel",
     "Interpolation",
     "ResizeCrop",
+    "max_valid_radius",
     "normalize_distortion_model",
 ]
 
@@ -70,6 +71,46 @@ _MIN_COEFFS: dict[DistortionModel, int] = {"none": 0, "plumb_bob": 4, "rational_
 _UNDISTORT_MAX_ITER = 100
 _UNDISTORT_EPS = 1e-12
 _UNDISTORT_RESIDUAL_PX = 1e-3  # a pixel whose undistortion leaves a larger reprojection error gives NaN
+
+
+@functools.lru_cache(maxsize=64)
+def max_valid_radius(model: DistortionModel, D: tuple[float, ...]) -> float:
+    """Return the largest normalised radius ``sqrt(x^2 + y^2)`` up to which the radial distortion is monotonic.
+
+    Beyond it the distortion polynomial folds back (a larger angle maps to a smaller image radius), so a pixel
+    has several preimages and a projected point can land inside the image from outside the field of view.
+    :meth:`CameraIntrinsics.project` and :meth:`CameraIntrinsics.undistort_points` give NaN past this radius.
+    Tangential terms are ignored (they are small for real lenses).
+
+    Args:
+        model: canonical distortion model.
+        D: its coefficients (as stored in :class:`CameraIntrinsics`).
+
+    Returns:
+        The radius, or ``inf`` when the distortion is monotonic everywhere checked (radius 1e3 or 90 degrees).
+    """
+    if model == "none" or not any(D):
+        return math.inf
+    if model == "equidistant":
+        k1, k2, k3, k4 = D
+        theta = np.linspace(0.0, math.pi / 2, 200_001)[:-1]
+        t2 = theta * theta
+        theta_d = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+        ok = np.diff(theta_d) > 0
+        if np.all(ok):
+            return math.inf
+        return float(np.tan(theta[int(np.argmin(ok))]))
+    k = D + (0.0,) * (8 - len(D))
+    # Geometric grid: fine near the centre where real fields of view are, out to radius 1e3.
+    r = np.concatenate([[0.0], np.geomspace(1e-4, 1e3, 200_000)])
+    r2 = r * r
+    num = 1.0 + r2 * (k[0] + r2 * (k[1] + r2 * k[4]))
+    den = 1.0 + r2 * (k[5] + r2 * (k[6] + r2 * k[7]))
+    rd = r * num / np.where(den > 0, den, 1.0)
+    ok = (np.diff(rd) > 0) & (den[1:] > 0) & (num[1:] > 0)
+    if np.all(ok):
+        return math.inf
+    return float(r[int(np.argmin(ok))])
 
 
 def normalize_distortion_model(name: str) -> DistortionModel:
@@ -466,19 +507,25 @@ class CameraIntrinsics:
         """Project camera-frame points to pixel coordinates, distortion applied.
 
         Matches ``cv2.projectPoints`` (plumb_bob, rational_polynomial) and ``cv2.fisheye.projectPoints``
-        (equidistant) with zero rvec/tvec.
+        (equidistant) with zero rvec/tvec, except that points past :func:`max_valid_radius` (where the distortion
+        polynomial folds back and OpenCV returns a meaningless pixel) give NaN.
 
         Args:
             points_cam: ``(N, 3)`` (or ``(..., 3)``) points in the camera frame, metres.
 
         Returns:
-            ``(N, 2) float64`` pixel coordinates ``(u, v)``; NaN for points with ``z <= 0`` or non-finite input.
+            ``(N, 2) float64`` pixel coordinates ``(u, v)``; NaN for points with ``z <= 0``, non-finite input, or
+            outside the distortion model's valid radius.
         """
         p = np.asarray(points_cam, dtype=np.float64)
         if p.ndim < 1 or p.shape[-1] != 3:
             raise GeometryError(f"points_cam: expected shape (N, 3), found {p.shape}")
         z = p[..., 2]
         valid = np.isfinite(p).all(axis=-1) & (z > 0)
+        r_max = max_valid_radius(self.distortion_model, self.D)
+        if math.isfinite(r_max):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                valid &= np.hypot(p[..., 0], p[..., 1]) <= r_max * np.where(valid, z, 0.0)
         zs = np.where(valid, z, 1.0)
         x = np.where(valid, p[..., 0], 0.0) / zs
         y = np.where(valid, p[..., 1], 0.0) / zs
@@ -493,7 +540,8 @@ class CameraIntrinsics:
         Uses OpenCV's iterative undistortion (``cv2.undistortPoints`` with criteria, or
         ``cv2.fisheye.undistortPoints`` for equidistant) with tight termination criteria, then polishes the result
         with Newton steps on this class's own distortion formulas, so that ``project`` inverts it to ~1e-9 px.
-        Pixels the model cannot invert (far outside the calibrated field of view) give NaN.
+        Pixels the model cannot invert (far outside the calibrated field of view, or whose only preimages lie
+        past :func:`max_valid_radius`) give NaN.
 
         Args:
             pixels: ``(N, 2)`` (or ``(..., 2)``) pixel coordinates ``(u, v)``.
@@ -525,7 +573,8 @@ class CameraIntrinsics:
             else:  # OpenCV >= 5: undistortPoints takes the criteria
                 init = cv2.undistortPoints(src, K, D, R=None, P=None, criteria=criteria)
             refined, err = self._refine_undistorted(np.asarray(init, dtype=np.float64).reshape(-1, 2), target[finite])
-            refined[~(err <= _UNDISTORT_RESIDUAL_PX)] = np.nan
+            r_max = max_valid_radius(self.distortion_model, self.D)
+            refined[~(err <= _UNDISTORT_RESIDUAL_PX) | (np.hypot(refined[:, 0], refined[:, 1]) > r_max)] = np.nan
             out[finite] = refined
         return out.reshape(shape)
 

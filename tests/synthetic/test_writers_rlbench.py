@@ -182,7 +182,8 @@ def test_layout(episode: SyntheticEpisode, written: dict[str, Any]) -> None:
     for cam in episode.cameras:
         for kind in ("rgb", "depth", "mask"):
             expected.add(f"{cam.name}_{kind}")
-            assert sorted(p.name for p in (out / f"{cam.name}_{kind}").iterdir()) == sorted(f"{i}.png" for i in range(n))
+            pngs = sorted(p.name for p in (out / f"{cam.name}_{kind}").iterdir())
+            assert pngs == sorted(f"{i}.png" for i in range(n))
     assert {p.name for p in out.iterdir()} == expected
     assert [p.name for p in out.parent.iterdir()] == ["episode3"]  # no temporary left behind
     with (out / "variation_number.pkl").open("rb") as f:
@@ -242,8 +243,8 @@ def test_low_dim_obs_pickle_globals(written: dict[str, Any]) -> None:
     found = pickle_globals(data)
     allowed = RLBENCH_CLASSES | NUMPY_HELPERS
     assert found <= allowed | {g for g in found if g[0] == "builtins"}, found - allowed
-    assert RLBENCH_CLASSES <= found
-    assert {("numpy", "ndarray"), ("numpy", "dtype")} <= found
+    assert found >= RLBENCH_CLASSES
+    assert found >= {("numpy", "ndarray"), ("numpy", "dtype")}
     assert any(name == "_reconstruct" for _, name in found)
     _, requested = load_demo(written["out"] / "low_dim_obs.pkl")
     assert requested == found

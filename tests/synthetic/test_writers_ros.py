@@ -117,8 +117,8 @@ def check_bag(path: Path, fmt: str, ep: SyntheticEpisode, frames: list[CameraFra
         seen[frame.camera] += 1
         topics = camera_topics(frame.camera)
         spec = specs[frame.camera]
-        log_rgb, rgb = msgs[topics["rgb"]][k]
-        log_depth, depth = msgs[topics["depth"]][k]
+        rgb = msgs[topics["rgb"]][k][1]
+        depth = msgs[topics["depth"]][k][1]
         for log, msg in (msgs[topics[t]][k] for t in topics):
             assert stamp_ns(msg.header) == frame.t_ns
             assert msg.header.frame_id == f"{frame.camera}_color_optical_frame"
@@ -270,7 +270,7 @@ def test_static_transforms_compose(realistic: Any) -> None:
     ep, _ = realistic
     edges = {child: (parent, T) for parent, child, T in static_transforms(ep)}
     for cam in ep.cameras:
-        parent, T_link = edges[f"{cam.name}_link"]
+        _, T_link = edges[f"{cam.name}_link"]
         _, T_opt = edges[cam.optical_frame]
         target = cam.T_ee_cam if cam.is_wrist else cam.T_base_cam
         np.testing.assert_allclose(T_link @ T_opt, target, atol=1e-12)
@@ -280,7 +280,7 @@ def test_static_transforms_compose(realistic: Any) -> None:
 
 @pytest.mark.parametrize("fmt", ["ros1", "ros2-sqlite", "mcap"])
 def test_existing_output_refused_then_overwritten(fmt: str, ideal: Any, tmp_path: Path) -> None:
-    ep, frames = ideal
+    ep = ideal[0]
     out = tmp_path / NAMES[fmt]
     if fmt == "ros2-sqlite":
         out.mkdir()

@@ -3,7 +3,8 @@
 Formats (``fmt`` of :func:`write_episode`) and what ``out`` is for each:
 
 - ``ros1``: a ROS1 bag file (``*.bag``), see :func:`dynarend_data.synthetic.writers.ros.write_ros1`.
-- ``ros2-sqlite``: a ROS2 bag directory with sqlite3 storage, see :func:`~dynarend_data.synthetic.writers.ros.write_ros2`.
+- ``ros2-sqlite``: a ROS2 bag directory with sqlite3 storage, see
+  :func:`dynarend_data.synthetic.writers.ros.write_ros2`.
 - ``ros2-mcap``: a ROS2 bag directory with mcap storage.
 - ``mcap``: a bare MCAP file (``*.mcap``), see :func:`dynarend_data.synthetic.writers.ros.write_mcap`.
 - ``rlbench``: an RLBench dataset root; the episode goes to ``<root>/<task>/variation<V>/episodes/episode<E>/``,

@@ -165,15 +165,16 @@ def write_rlbench(
         The episode folder.
 
     Raises:
-        SynthError: a camera name outside RLBench's, a camera with lens distortion, bad arguments, an existing episode folder without
-            ``overwrite``, or a failed write.
+        SynthError: a camera name outside RLBench's, a camera with lens distortion, bad arguments, an existing
+            episode folder without ``overwrite``, or a failed write.
     """
     import cv2
 
     bad = [cam.name for cam in episode.cameras if cam.name not in RLBENCH_CAMERAS]
     if bad:
         raise SynthError(
-            f"RLBench has no camera named {', '.join(map(repr, bad))}; expected names from: {', '.join(RLBENCH_CAMERAS)}"
+            f"RLBench has no camera named {', '.join(map(repr, bad))}; "
+            f"expected names from: {', '.join(RLBENCH_CAMERAS)}"
         )
     distorted = [f"{c.name} ({c.intrinsics.distortion_model})" for c in episode.cameras if _is_distorted(c)]
     if distorted:

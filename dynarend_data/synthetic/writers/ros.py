@@ -57,8 +57,8 @@ if TYPE_CHECKING:
 
 __all__ = [
     "IMAGE_LATENCY_NS",
-    "R_LINK_OPTICAL",
     "ROBOT_LATENCY_NS",
+    "R_LINK_OPTICAL",
     "RosMessage",
     "build_messages",
     "camera_topics",
@@ -419,10 +419,9 @@ def _robot_messages(episode: SyntheticEpisodeLike) -> Iterator[RosMessage]:
     joint_vel = np.asarray(robot.joint_vel, dtype=np.float64).reshape(n, -1)
     finger_pos = np.asarray(robot.finger_pos, dtype=np.float64).reshape(n, -1)
     ee_pose = np.asarray(robot.ee_pose, dtype=np.float64).reshape(n, 7)
+    finger_vel: np.ndarray = np.zeros_like(finger_pos)
     if n >= 2:
-        finger_vel = np.gradient(finger_pos, t_ns.astype(np.float64) * 1e-9, axis=0)
-    else:
-        finger_vel = np.zeros_like(finger_pos)
+        finger_vel = np.asarray(np.gradient(finger_pos, t_ns.astype(np.float64) * 1e-9, axis=0))
     names = [*robot.joint_names, *robot.finger_names]
     if len(names) != joint_pos.shape[1] + finger_pos.shape[1]:
         raise SynthError(
@@ -602,6 +601,7 @@ def _base_array(typename: str, value: Any, count: int, plain: bool) -> Any:
     if typename == "string":
         return [] if value is None else [str(v) for v in value]
     dtype = _NUMPY_DTYPES[typename]
+    arr: np.ndarray
     arr = np.zeros(count, dtype=dtype) if value is None else np.ascontiguousarray(value, dtype=dtype).reshape(-1)
     if count and arr.size != count:
         raise SynthError(f"Array of {typename}: expected {count} values, found {arr.size}")
