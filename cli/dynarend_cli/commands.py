@@ -45,9 +45,20 @@ def add_synth(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
 
 
+def _realism(args: argparse.Namespace) -> object:
+    from dynarend_data.synthetic.config import RealismConfig
+
+    if not args.realistic:
+        return RealismConfig()
+    preset = RealismConfig.realistic()
+    if getattr(args, "fmt", "") == "rlbench":  # simulated RLBench cameras have no lens distortion
+        preset = preset.model_copy(update={"distortion": False})
+    return preset
+
+
 def _synth_config(args: argparse.Namespace, seed: int) -> object:
     from dynarend_data.errors import ConfigError
-    from dynarend_data.synthetic.config import RealismConfig, SynthConfig
+    from dynarend_data.synthetic.config import SynthConfig
 
     rate = args.rate if args.rate is not None else (20.0 if getattr(args, "fmt", "") == "rlbench" else 30.0)
     try:
@@ -60,7 +71,7 @@ def _synth_config(args: argparse.Namespace, seed: int) -> object:
             wrist_camera=args.wrist,
             camera_rate_hz=rate,
             robot_rate_hz=max(args.robot_rate, rate),
-            realism=RealismConfig.realistic() if args.realistic else RealismConfig(),
+            realism=_realism(args),
         )
     except ValueError as err:
         raise ConfigError(f"synthetic episode options: {err}") from err

@@ -398,7 +398,7 @@ class CameraIntrinsics:
             data["width"],
             data["height"],
             distortion_model=data.get("distortion_model") or "none",
-            D=data.get("D") or (),
+            D=() if data.get("D") is None else data["D"],
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -749,7 +749,7 @@ class CameraIntrinsics:
         return self.resized(resize_w, resize_h).cropped(x0, y0, s, s), op
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=4)
 def _pixel_rays_cached(cam: CameraIntrinsics) -> np.ndarray:
     """Compute (and cache, read-only) the ``(H, W, 3)`` z=1 rays of every pixel centre."""
     u, v = np.meshgrid(np.arange(cam.width, dtype=np.float64), np.arange(cam.height, dtype=np.float64))

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dynarend_data.errors import CalibrationError, GeometryError
-from dynarend_data.geometry.cameras import CameraIntrinsics, ResizeCrop, normalize_distortion_model
+from dynarend_data.geometry.cameras import CameraIntrinsics, ResizeCrop, max_valid_radius, normalize_distortion_model
 
 W, H = 640, 480
 PLUMB_BOB = (-0.28, 0.07, 1e-3, -5e-4, 0.0)
@@ -121,6 +121,27 @@ def test_pixel_rays_times_depth_equals_unproject(model: str) -> None:
     back = cam.project(rays.reshape(-1, 3)).reshape(H, W, 2)
     u, v = np.meshgrid(np.arange(W), np.arange(H))
     assert np.abs(back - np.stack([u, v], axis=-1)).max() < 1e-6
+
+
+def test_fold_over_of_the_distortion_polynomial_gives_nan() -> None:
+    for model in DISTORTED:
+        assert max_valid_radius(model, CAMERAS[model].D) == np.inf
+    # r_d = r (1 - 0.6 r^2 + 0.1 r^4) rises to r = 0.8285, falls, then rises again past r = 1.71.
+    cam = CameraIntrinsics(W, H, 300.0, 300.0, 319.5, 239.5, "plumb_bob", (-0.6, 0.1, 0.0, 0.0, 0.0))
+    r_max = max_valid_radius(cam.distortion_model, cam.D)
+    assert r_max == pytest.approx(np.sqrt(1.8 - np.sqrt(1.8**2 - 2.0)), rel=1e-4)
+    far = np.array([[1.9 * 0.8, 1.9 * 0.6, 1.0]])  # r = 1.9: OpenCV projects it inside the image, wrongly
+    ref, _ = cv2.projectPoints(far, np.zeros(3), np.zeros(3), cam.K, np.array(cam.D))
+    assert 0 <= ref[0, 0, 0] < W and 0 <= ref[0, 0, 1] < H
+    assert np.all(np.isnan(cam.project(far)))
+    # That pixel's physical preimage is the one on the first (monotonic) branch, not the far point.
+    xy = cam.undistort_points(ref.reshape(1, 2))[0]
+    assert np.hypot(*xy) < r_max
+    np.testing.assert_allclose(cam.project(np.array([[xy[0], xy[1], 1.0]])), ref.reshape(1, 2), atol=1e-6)
+    near = np.array([[0.5 * 0.8, 0.5 * 0.6, 1.0]])
+    np.testing.assert_allclose(cam.unproject(cam.project(near), [1.0]), near, atol=1e-9)
+    rays = cam.pixel_rays()
+    assert np.isnan(rays[0, 0, 0]) and np.all(np.isfinite(rays[200:280, 280:360]))
 
 
 # ------------------------------------------------------------------------------------------- resize and crop

@@ -175,7 +175,7 @@ def test_as_transform() -> None:
         se3.as_transform(bad_row, name="T_base_cam")
     refl = T.copy()
     refl[:3, :3] = -refl[:3, :3]
-    with pytest.raises(GeometryError, match="T_base_cam rotation.*det"):
+    with pytest.raises(GeometryError, match=r"T_base_cam rotation.*det"):
         se3.as_transform(refl, name="T_base_cam")
     with pytest.raises(GeometryError, match=r"\(3, 3\)"):
         se3.as_transform(np.eye(3))
@@ -251,8 +251,8 @@ def test_rotation_angle_is_accurate_at_small_and_half_turns() -> None:
     R1 = _rz(0.2) @ _rx(0.7)
     assert float(se3.rotation_distance(R0, R1)) == pytest.approx(0.7, abs=1e-12)
     assert float(se3.rotation_distance(R1, R0)) == pytest.approx(0.7, abs=1e-12)
-    axis, angle = se3.matrix_to_axis_angle(np.eye(3))
-    assert float(angle) == 0.0 and np.linalg.norm(axis) == pytest.approx(1.0)
+    axis0, angle0 = se3.matrix_to_axis_angle(np.eye(3))
+    assert float(angle0) == 0.0 and np.linalg.norm(axis0) == pytest.approx(1.0)
     with pytest.raises(GeometryError, match="axis"):
         se3.axis_angle_to_matrix([0.0, 0.0, 0.0], 1.0)
 
