@@ -1,0 +1,115 @@
+"""What every ingest source hands to the episode writer: camera descriptions and synchronised frames.
+
+A source (ROS bag / MCAP through the synchroniser, or an RLBench folder, which is synchronous already) produces a
+:class:`SourceEpisode`: static facts (cameras with calibration, robot joint names, instruction) plus an iterator of
+:class:`SyncedFrame` in time order. Frames are produced one at a time so memory stays bounded by a few frames.
+
+Conventions: ``T_base_cam`` maps camera (OpenCV) coordinates into the robot base frame; depth is z-depth in metres,
+float32, 0 = no measurement; quaternions ``xyzw``; times integer nanoseconds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from dynarend_data.geometry.cameras import CameraIntrinsics
+
+
+@dataclass(frozen=True)
+class CameraInfo:
+    """One camera of an episode as ingest resolved it.
+
+    Attributes:
+        name: camera name (``front``, ``wrist``, ...).
+        intrinsics: intrinsics of the RGB images as they will be stored (after undistortion when asked).
+        T_base_cam: (4, 4) pose of a fixed camera in the base frame; None for a moving camera, whose per-frame poses
+            come in :attr:`SyncedFrame.T_base_cam`.
+        has_depth: whether frames carry a depth image (registered to the RGB image: same size and intrinsics).
+    """
+
+    name: str
+    intrinsics: CameraIntrinsics
+    T_base_cam: np.ndarray | None
+    has_depth: bool = True
+
+    @property
+    def moving(self) -> bool:
+        """True for a camera whose pose changes per frame (e.g. a wrist camera)."""
+        return self.T_base_cam is None
+
+
+@dataclass(frozen=True)
+class SyncedFrame:
+    """Everything of one episode frame, resampled onto one time.
+
+    Attributes:
+        t_ns: the frame's time (the reference stream's stamp, or the fixed-rate grid time).
+        rgb: camera name -> (H, W, 3) uint8 RGB.
+        depth_m: camera name -> (H, W) float32 metres, 0 = no measurement (cameras with depth only).
+        T_base_cam: camera name -> (4, 4) pose, for moving cameras only.
+        joint_pos: (J,) float64 radians, or None for recordings without joint states.
+        joint_vel: (J,) float64 rad/s, or None.
+        ee_pose: (7,) float64 xyz + quat xyzw in the base frame, or None.
+        gripper_open: True / False, or None when unknown.
+    """
+
+    t_ns: int
+    rgb: dict[str, np.ndarray] = field(default_factory=dict)
+    depth_m: dict[str, np.ndarray] = field(default_factory=dict)
+    T_base_cam: dict[str, np.ndarray] = field(default_factory=dict)
+    joint_pos: np.ndarray | None = None
+    joint_vel: np.ndarray | None = None
+    ee_pose: np.ndarray | None = None
+    gripper_open: bool | None = None
+
+
+@dataclass(frozen=True)
+class StreamReport:
+    """Synchronisation figures of one input stream (camera image, depth, joint states, ...)."""
+
+    seen: int
+    kept: int
+    dropped: int
+    max_offset_ms: float
+    median_offset_ms: float
+    clock_offset_ms: float = 0.0
+
+
+@dataclass
+class SourceEpisode:
+    """A recording ready to be written as an episode.
+
+    Attributes:
+        episode_id: the episode's id in the dataset.
+        source_path: the recording (file or folder).
+        source_kind: ``ros1``, ``ros2``, ``mcap`` or ``rlbench``.
+        cameras: the cameras, in a stable order.
+        joint_names: names of the joints in :attr:`SyncedFrame.joint_pos` (empty without joint states).
+        frame_count: number of frames :attr:`frames` will yield.
+        frame_rate_hz: nominal rate of the frames.
+        frames: iterator of the synchronised frames (consumed once).
+        instruction: the language instruction, "" when none.
+        base_frame: name of the robot base frame.
+        ee_frame: name of the end-effector frame.
+        sync: stream name -> synchronisation report.
+        warnings: things a person should know (e.g. a clock offset larger than the matching tolerance).
+    """
+
+    episode_id: str
+    source_path: str
+    source_kind: str
+    cameras: list[CameraInfo]
+    joint_names: list[str]
+    frame_count: int
+    frame_rate_hz: float
+    frames: Iterator[SyncedFrame]
+    instruction: str = ""
+    base_frame: str = "base"
+    ee_frame: str = "ee"
+    sync: dict[str, StreamReport] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
