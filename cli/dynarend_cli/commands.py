@@ -106,3 +106,61 @@ def run_demo(args: argparse.Namespace) -> int:
     for what, path in report.outputs:
         print(f"  {what:<28} {path}")
     return 0
+
+
+def add_ingest(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``dynarend ingest``."""
+    p.add_argument("sources", nargs="+", type=Path, metavar="SOURCE",
+                   help="recordings (.bag, .mcap, ROS2 bag folders, RLBench episode folders) or folders of them")
+    p.add_argument("--out", type=Path, help="dataset folder to create")
+    p.add_argument("--topics", type=Path, metavar="MAP.yaml", help="topic map (default: proposed from the recording)")
+    p.add_argument("--print-topics", action="store_true", help="print the proposed topic map of each recording, stop")
+    p.add_argument("--rate", type=float, metavar="HZ",
+                   help="resample onto a fixed rate instead of the reference camera (RLBench: its frame rate, 20)")
+    p.add_argument("--tolerance-ms", type=float, help="max image stamp offset when matching (default half a period)")
+    p.add_argument("--clock-offsets", choices=("report", "correct"),
+                   help="report (default) or subtract a detected constant clock offset between streams")
+    p.add_argument("--calib", type=Path, action="append", default=[], metavar="FILE",
+                   help="calibration file (kalibr camchain, easy_handeye, 4x4 matrix, COLMAP model); repeatable")
+    p.add_argument("--instruction", help="language instruction (overrides the recording's)")
+    p.add_argument("--undistort", action="store_true", help="undistort images; stored intrinsics have no distortion")
+    p.add_argument("--cameras", help="RLBench: comma-separated cameras to keep (default all)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
+
+
+def run_ingest(args: argparse.Namespace) -> int:
+    """``dynarend ingest``: recordings -> dataset."""
+    from dynarend_data.errors import ConfigError
+    from dynarend_data.ingest.run import IngestConfig, find_recordings
+    from dynarend_data.ingest.run import run_ingest as ingest
+    from dynarend_data.ingest.topics import TopicMap
+
+    if args.print_topics:
+        from dynarend_data.ingest.rosbag import list_topics, propose_topic_map
+
+        for rec in find_recordings(args.sources):
+            print(f"# {rec.path} ({rec.kind})")
+            if rec.kind == "rlbench":
+                print("# RLBench episodes need no topic map")
+                continue
+            print(propose_topic_map(list_topics(rec.path)).to_yaml())
+        return 0
+    if args.out is None:
+        raise ConfigError("--out DATASET is required (unless --print-topics)")
+    tmap = TopicMap.load(args.topics) if args.topics else None
+    try:
+        cfg = IngestConfig(
+            topic_map=tmap, rate_hz=args.rate, tolerance_ms=args.tolerance_ms, clock_offsets=args.clock_offsets,
+            calibration_files=tuple(str(p) for p in args.calib), instruction=args.instruction,
+            undistort=args.undistort, cameras=tuple(args.cameras.split(",")) if args.cameras else None,
+            overwrite=args.overwrite,
+        )
+    except ValueError as err:
+        raise ConfigError(f"ingest options: {err}") from err
+    report = ingest(cfg, args.sources, args.out, log=lambda m: print(m, file=sys.stderr))
+    for ep in report.episodes:
+        print(f"{ep.id}: {ep.frame_count} frames from {ep.source}")
+    if report.warnings:
+        print(f"{len(report.warnings)} warning(s), see above")
+    print(f"dataset: {report.out}")
+    return 0

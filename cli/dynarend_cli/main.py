@@ -17,6 +17,8 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callab
              commands.run_demo),
     "synth": ("write synthetic recordings with ground truth (ROS1, ROS2, MCAP, RLBench)", commands.add_synth,
               commands.run_synth),
+    "ingest": ("recordings (ROS1/ROS2 bags, MCAP, RLBench) -> synchronised, calibrated episodes", commands.add_ingest,
+               commands.run_ingest),
 }
 
 

@@ -32,10 +32,14 @@ class EpisodeCamera(Frozen):
 class StreamSync(Frozen):
     """How one stream was synchronised to the episode's frame times."""
 
-    kept: int = Field(ge=0)
-    dropped: int = Field(ge=0)
-    max_offset_ms: float = Field(ge=0)
-    clock_offset_ms: float = Field(0.0, description="offset estimated and removed before matching")
+    seen: int = Field(ge=0, description="messages of the stream in the recording")
+    kept: int = Field(ge=0, description="distinct messages used by at least one frame")
+    dropped: int = Field(ge=0, description="messages no frame used")
+    max_offset_ms: float = Field(ge=0, description="largest |stamp - frame time| of the messages used")
+    median_offset_ms: float = Field(0.0, ge=0, description="median |stamp - frame time| of the messages used")
+    clock_offset_ms: float = Field(
+        0.0, description="constant clock offset estimated from log time - header stamp, relative to the reference"
+    )
 
 
 class EpisodeSource(Frozen):

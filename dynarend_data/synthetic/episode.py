@@ -179,7 +179,11 @@ class SyntheticEpisode:
     # ------------------------------------------------------------------------------------------------ recording
     @cached_property
     def frame_slots(self) -> tuple[_FrameSlot, ...]:
-        """Every recorded frame (after drops), with true and stamped times, ordered by stamp then camera."""
+        """Every recorded frame (after drops), with true and stamped times.
+
+        Ordered by true capture time then camera: the order a recorder receives them (stamps of a camera with a
+        clock offset are shifted, its log times are not).
+        """
         cfg, real = self.config, self.config.realism
         slots = []
         for ci, cam in enumerate(self.cameras):
@@ -196,7 +200,7 @@ class SyntheticEpisode:
                     continue
                 t_true = int(np.clip(round(k * period_ns + jitter[k]), 0, end_ns))
                 slots.append(_FrameSlot(ci, k, t_true, t_true + self.meta.clock_offset_ns[cam.name]))
-        slots.sort(key=lambda s: (s.t_ns, s.camera_index))
+        slots.sort(key=lambda s: (s.t_true_ns, s.camera_index))
         return tuple(slots)
 
     def frame_count(self, camera: str) -> int:
@@ -211,10 +215,28 @@ class SyntheticEpisode:
         depth = apply_depth_realism(r.depth_m, self.config, ci, index)
         return CameraFrame(cam.name, index, t_ns, t_true_ns, r.rgb, depth, r.object_id, T_base_cam)
 
-    def camera_frames(self) -> Iterator[CameraFrame]:
-        """Yield every recorded frame of every camera in stamp order, rendering one at a time."""
-        for s in self.frame_slots:
-            yield self._frame(s.camera_index, s.index, s.t_true_ns, s.t_ns)
+    def camera_frames(self, *, workers: int = 2) -> Iterator[CameraFrame]:
+        """Yield every recorded frame of every camera in :attr:`frame_slots` order (true capture time).
+
+        Frames are rendered by ``workers`` threads a few frames ahead (open3d and numpy release the GIL), so
+        memory holds at most ``2 * workers`` frames.
+        """
+        if workers <= 1:
+            for s in self.frame_slots:
+                yield self._frame(s.camera_index, s.index, s.t_true_ns, s.t_ns)
+            return
+        from collections import deque
+        from concurrent.futures import Future, ThreadPoolExecutor
+
+        slots = iter(self.frame_slots)
+        with ThreadPoolExecutor(workers) as pool:
+            pending: deque[Future[CameraFrame]] = deque()
+            for s in slots:
+                pending.append(pool.submit(self._frame, s.camera_index, s.index, s.t_true_ns, s.t_ns))
+                if len(pending) >= 2 * workers:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
 
     def frames_at(self, t_true_ns: int) -> dict[str, CameraFrame]:
         """Every camera rendered at one true time (no drops, no jitter, no clock offset; depth realism applies)."""

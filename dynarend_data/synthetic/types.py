@@ -152,7 +152,7 @@ class SyntheticEpisodeLike(Protocol):
         ...
 
     def camera_frames(self) -> Iterator[CameraFrame]:
-        """Yield every recorded frame of every camera, ordered by ``t_ns`` (ties by camera order)."""
+        """Yield every recorded frame of every camera, ordered by ``t_true_ns`` (ties by camera order)."""
         ...
 
     def frames_at(self, t_true_ns: int) -> dict[str, CameraFrame]:

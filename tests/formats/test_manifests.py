@@ -49,7 +49,7 @@ def examples():
             "wrist": EpisodeCamera(calibration=CAL, poses_key="poses/wrist", rgb_key="rgb/wrist"),
         },
         robot=EpisodeRobot(joint_names=[f"j{i}" for i in range(7)]),
-        sync={"front": StreamSync(kept=10, dropped=1, max_offset_ms=4.2)},
+        sync={"front": StreamSync(seen=11, kept=10, dropped=1, max_offset_ms=4.2, median_offset_ms=1.0)},
     )
     yield KeyframesManifest(method="peract", frame_count=5, keyframes=[2, 4], next_keyframe=[2, 2, 2, 4, 4])
     yield AugmentTrajectory(episode="ep0", keyframe=2, trajectory=0, seed=1, base_camera="front",

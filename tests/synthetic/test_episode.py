@@ -106,7 +106,7 @@ def test_realism_options():
         assert np.all(offset == int(real.clock_offset_ms[ci] * 1e6))
         jitter = np.array([s.t_true_ns - s.index * 1e8 for s in slots[1:-1]]) / 1e6
         assert 1.5 < jitter.std() < 4.5
-    ts = [s.t_ns for s in noisy.frame_slots]
+    ts = [s.t_true_ns for s in noisy.frame_slots]
     assert ts == sorted(ts)
 
 

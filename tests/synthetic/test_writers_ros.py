@@ -122,7 +122,7 @@ def check_bag(path: Path, fmt: str, ep: SyntheticEpisode, frames: list[CameraFra
         for log, msg in (msgs[topics[t]][k] for t in topics):
             assert stamp_ns(msg.header) == frame.t_ns
             assert msg.header.frame_id == f"{frame.camera}_color_optical_frame"
-            assert log == frame.t_ns + IMAGE_LATENCY_NS > frame.t_ns
+            assert log == frame.t_true_ns + IMAGE_LATENCY_NS  # the recorder clock: true time, not the stamp
         assert rgb.encoding == "rgb8"
         np.testing.assert_array_equal(image_array(rgb), frame.rgb)
         assert depth.encoding == depth_encoding
@@ -252,7 +252,7 @@ def test_mcap_library_reads_back(fmt: str, realistic: Any, tmp_path: Path) -> No
         for topic in camera_topics(cam.name).values():
             assert counts[topic] == len(cam_frames)
         for frame, (log, msg) in zip(cam_frames, rgb[camera_topics(cam.name)["rgb"]], strict=True):
-            assert stamp_ns(msg.header) == frame.t_ns < log
+            assert stamp_ns(msg.header) == frame.t_ns and log == frame.t_true_ns + IMAGE_LATENCY_NS
             got = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.width, 3)
             np.testing.assert_array_equal(got, frame.rgb)
 

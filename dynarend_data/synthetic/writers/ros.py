@@ -32,7 +32,8 @@ in the ROS2 bags' offered QoS):
   Composing the two transforms gives ``CameraSpec.T_base_cam`` (or ``T_ee_cam``).
 - ``/instruction`` (``std_msgs/String``): the episode's language instruction.
 
-Record (log) time = header stamp + a deterministic transport latency: :data:`IMAGE_LATENCY_NS` for camera topics,
+Record (log) time = true capture time + a deterministic transport latency (so a camera whose clock is offset
+has stamps that differ from its log times by the offset): :data:`IMAGE_LATENCY_NS` for camera topics,
 :data:`ROBOT_LATENCY_NS` for ``/joint_states`` and ``/tf``; the two static messages are logged at the first stamp.
 So, as on a real robot, log times and header stamps differ. Messages are written in log-time order.
 """
@@ -358,7 +359,7 @@ def _frame_messages(frame: CameraFrame, specs: dict[str, CameraSpec], depth_enco
         depth_data[~(depth_data > 0)] = np.nan
         bytes_per_pixel = 4
     stamp = int(frame.t_ns)
-    log_ns = stamp + IMAGE_LATENCY_NS
+    log_ns = frame.t_true_ns + IMAGE_LATENCY_NS  # the recorder's clock: true time + latency, not the stamp
     header = {"seq": int(frame.index), "stamp": stamp, "frame_id": spec.optical_frame}
     info = _camera_info(spec, header)
     topics = camera_topics(spec.name)

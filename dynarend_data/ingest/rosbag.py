@@ -1,0 +1,680 @@
+"""ROS1 bags, ROS2 bag folders (sqlite3 or mcap storage) and bare MCAP files, read with rosbags' ``AnyReader``.
+
+Reading happens in two passes over the recording, both streaming:
+
+1. **Index.** Every message of the mapped topics is visited once: image messages only for their header stamp
+   (parsed from the raw bytes, without deserialising the pixels), everything small (camera_info, tf, joint states,
+   poses, the instruction) deserialised and kept.
+2. **Plan.** Each stream is resampled onto the reference camera's stamps (or a fixed ``rate_hz`` grid): the nearest
+   image within the tolerance (default half the reference period), joint states and poses interpolated (slerp for
+   rotations). Frames without a full set of images are dropped and counted. A constant clock offset between streams
+   is estimated from (log time - header stamp) and reported per stream; it is subtracted before matching only with
+   ``clock_offsets: correct`` (transport latencies differ between drivers, so the estimate is a hint, not a fact).
+3. **Stream.** The image messages are read again in log order; each needed one is decoded once, assigned to the
+   frames that use it, and a frame is handed on as soon as it is complete, so memory holds a few frames only.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dynarend_data.errors import CalibrationError, DynarendError, IngestError
+from dynarend_data.ingest.topics import TopicMap, propose_topic_map
+from dynarend_data.ingest.types import CameraInfo, SourceEpisode, StreamReport, SyncedFrame
+
+NS = 1_000_000_000
+
+
+def detect_kind(path: Path) -> str | None:
+    """``ros1`` for a ``.bag`` file, ``ros2`` for a bag folder (``metadata.yaml``), ``mcap`` for a ``.mcap`` file."""
+    path = Path(path)
+    if path.is_file() and path.suffix == ".bag":
+        return "ros1"
+    if path.is_file() and path.suffix == ".mcap":
+        return "mcap"
+    if path.is_dir() and (path / "metadata.yaml").is_file():
+        return "ros2"
+    return None
+
+
+def _reader(path: Path) -> Any:
+    from rosbags.highlevel import AnyReader
+
+    return AnyReader([Path(path)])
+
+
+def _read_errors() -> tuple[type[BaseException], ...]:
+    """Exceptions that mean a truncated, corrupt or unreadable recording (not a bug of ours)."""
+    import sqlite3
+
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag1 import ReaderError as Reader1Error
+    from rosbags.rosbag2 import ReaderError as Reader2Error
+    from rosbags.serde import SerdeError
+
+    errors: list[type[BaseException]] = [AnyReaderError, Reader1Error, Reader2Error, SerdeError, OSError, EOFError,
+                                         struct.error, sqlite3.Error]
+    try:
+        from mcap.exceptions import McapError
+
+        errors.append(McapError)
+    except ImportError:  # pragma: no cover
+        pass
+    return tuple(errors)
+
+
+def _stamp_from_raw(raw: memoryview | bytes, is2: bool) -> int:
+    """Header stamp of a message that starts with std_msgs/Header, from its serialised bytes."""
+    if is2:  # CDR: 4-byte encapsulation, int32 sec, uint32 nanosec
+        sec, nsec = struct.unpack_from("<iI", raw, 4)
+    else:  # ROS1: uint32 seq, uint32 sec, uint32 nsec
+        sec, nsec = struct.unpack_from("<II", raw, 4)
+    return int(sec) * NS + int(nsec)
+
+
+def _stamp(header: Any) -> int:
+    stamp = header.stamp
+    nsec = getattr(stamp, "nanosec", None)
+    if nsec is None:
+        nsec = stamp.nsec
+    return int(stamp.sec) * NS + int(nsec)
+
+
+@dataclass
+class _Index:
+    """Pass 1: what the recording holds."""
+
+    topic_types: dict[str, str]
+    counts: dict[str, int]
+    stamps: dict[str, list[int]] = field(default_factory=dict)
+    logs: dict[str, list[int]] = field(default_factory=dict)
+    first: dict[str, Any] = field(default_factory=dict)
+    joint_t: list[int] = field(default_factory=list)
+    joint_msgs: list[Any] = field(default_factory=list)
+    pose_t: list[int] = field(default_factory=list)
+    pose7: list[np.ndarray] = field(default_factory=list)
+    bool_t: list[int] = field(default_factory=list)
+    bools: list[bool] = field(default_factory=list)
+    instruction: str | None = None
+    tf: Any = None
+
+
+def list_topics(path: Path) -> dict[str, str]:
+    """``{topic: msgtype}`` of a recording (message types in ROS2 style, ``sensor_msgs/msg/Image``)."""
+    try:
+        with _reader(path) as reader:
+            return {c.topic: c.msgtype for c in reader.connections}
+    except _read_errors() as err:
+        raise IngestError(f"{path}: cannot open the recording: {err}") from err
+
+
+def _index(path: Path, tmap: TopicMap, image_topics: set[str]) -> _Index:
+    from dynarend_data.ingest.calibration import TfBuffer
+
+    with _reader(path) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        counts: dict[str, int] = {}
+        for c in reader.connections:
+            counts[c.topic] = counts.get(c.topic, 0) + c.msgcount
+        idx = _Index(topic_types=types, counts=counts, tf=TfBuffer())
+        wanted = tmap.topics() | {"/tf", "/tf_static"}
+        missing = sorted(t for t in tmap.topics() if t not in types)
+        if missing:
+            raise IngestError(
+                f"{path}: topic {missing[0]} of the topic map is not in the recording "
+                f"(expected it; found topics: {', '.join(sorted(types)) or 'none'})"
+            )
+        conns = [c for c in reader.connections if c.topic in wanted]
+        r = tmap.robot
+        for conn, log_ns, raw in reader.messages(connections=conns):
+            topic = conn.topic
+            if topic in image_topics:
+                idx.stamps.setdefault(topic, []).append(_stamp_from_raw(raw, reader.is2))
+                idx.logs.setdefault(topic, []).append(int(log_ns))
+                if topic not in idx.first:
+                    idx.first[topic] = reader.deserialize(raw, conn.msgtype)
+                continue
+            msg = reader.deserialize(raw, conn.msgtype)
+            if topic in ("/tf", "/tf_static"):
+                idx.tf.add_message(msg, static=topic == "/tf_static")
+            elif topic == r.joint_states:
+                idx.joint_t.append(_stamp(msg.header) or int(log_ns))
+                idx.joint_msgs.append(msg)
+                idx.logs.setdefault(topic, []).append(int(log_ns))
+            elif topic == r.ee_pose_topic:
+                p, q = msg.pose.position, msg.pose.orientation
+                idx.pose_t.append(_stamp(msg.header))
+                idx.pose7.append(np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w]))
+            elif topic == r.gripper_bool_topic:
+                idx.bool_t.append(int(log_ns))
+                idx.bools.append(bool(msg.data))
+            elif topic == tmap.instruction_topic:
+                if idx.instruction is None:
+                    idx.instruction = str(msg.data)
+            elif topic not in idx.first:
+                idx.first[topic] = msg
+    return idx
+
+
+def _propose(path: Path, topic_types: dict[str, str], tf_frames: list[str]) -> TopicMap:
+    try:
+        return propose_topic_map(topic_types, tf_frames)
+    except ValueError as err:
+        raise IngestError(
+            f"{path}: no camera or joint state topic found to propose a topic map from "
+            f"(topics: {', '.join(sorted(topic_types))}); pass --topics MAP.yaml"
+        ) from err
+
+
+def _check_monotonic(path: Path, topic: str, stamps: np.ndarray) -> None:
+    if len(stamps) > 1:
+        bad = np.flatnonzero(np.diff(stamps) <= 0)
+        if len(bad):
+            i = int(bad[0])
+            raise IngestError(
+                f"{path}: topic {topic}: header stamps must increase, but message {i + 1} is stamped "
+                f"{stamps[i + 1] / NS:.6f} s after message {i} at {stamps[i] / NS:.6f} s"
+            )
+
+
+def _nearest(stamps: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the nearest stamp to each ``t`` and the signed offset ``stamp - t`` (ns)."""
+    j = np.searchsorted(stamps, t)
+    lo = np.clip(j - 1, 0, len(stamps) - 1)
+    hi = np.clip(j, 0, len(stamps) - 1)
+    pick = np.where(np.abs(stamps[hi] - t) < np.abs(stamps[lo] - t), hi, lo)
+    return pick, stamps[pick] - t
+
+
+@dataclass(frozen=True)
+class RosbagOptions:
+    """Options of the ROS reader (filled from ``IngestConfig``)."""
+
+    rate_hz: float | None = None
+    tolerance_ms: float | None = None
+    undistort: bool = False
+    instruction: str | None = None
+    clock_offsets: str | None = None
+    calibration: tuple[Any, ...] = ()  # CalibrationFile objects from --calib
+
+
+def open_rosbag_episode(
+    path: Path,
+    *,
+    episode_id: str,
+    kind: str,
+    topic_map: TopicMap | None = None,
+    options: RosbagOptions | None = None,
+) -> tuple[SourceEpisode, TopicMap]:
+    """Index and plan a ROS recording; returns the episode (frames stream lazily) and the topic map used."""
+    path = Path(path)
+    opts = options or RosbagOptions()
+    try:
+        return _open(path, episode_id, kind, topic_map, opts)
+    except DynarendError as err:
+        if isinstance(err, IngestError):
+            raise
+        raise IngestError(f"{path}: {err}") from err
+    except _read_errors() as err:  # truncated / corrupt files
+        raise IngestError(f"{path}: cannot read the recording ({type(err).__name__}: {err})") from err
+
+
+def _open(
+    path: Path, episode_id: str, kind: str, topic_map: TopicMap | None, opts: RosbagOptions
+) -> tuple[SourceEpisode, TopicMap]:
+    topic_types = list_topics(path)
+    if not topic_types:
+        raise IngestError(f"{path}: the recording has no topics (expected camera and/or joint state topics)")
+    tmap = topic_map or _propose(path, topic_types, [])
+    if opts.rate_hz is not None or opts.tolerance_ms is not None or opts.clock_offsets is not None:
+        update: dict[str, Any] = {}
+        if opts.rate_hz is not None:
+            update["rate_hz"] = opts.rate_hz
+        if opts.tolerance_ms is not None:
+            update["tolerance_ms"] = opts.tolerance_ms
+        if opts.clock_offsets is not None:
+            update["clock_offsets"] = opts.clock_offsets
+        tmap = tmap.model_copy(update=update)
+    image_topics = {t for c in tmap.cameras.values() for t in (c.rgb, c.depth) if t}
+    idx = _index(path, tmap, image_topics)
+    if topic_map is None and tmap.robot.ee_frame is None and idx.tf.frames():
+        guess = _propose(path, topic_types, sorted(idx.tf.frames())).robot.ee_frame
+        tmap = tmap.model_copy(update={"robot": tmap.robot.model_copy(update={"ee_frame": guess})})
+    if sum(idx.counts.get(t, 0) for t in tmap.topics()) == 0:
+        raise IngestError(f"{path}: the mapped topics hold no messages (empty recording)")
+    for topic in image_topics:
+        if not idx.stamps.get(topic):
+            raise IngestError(f"{path}: topic {topic} has no messages (expected images)")
+        _check_monotonic(path, topic, np.asarray(idx.stamps[topic], np.int64))
+    plan = _plan(path, tmap, idx, opts)
+    return plan, tmap
+
+
+# ------------------------------------------------------------------------------------------------------ planning
+@dataclass
+class _Camera:
+    name: str
+    info: CameraInfo
+    rgb: str
+    depth: str | None
+    frame_id: str
+    depth_reg: tuple[Any, Any, np.ndarray] | None  # (depth_K, color_K, T_color_depth) when not registered
+    depth_unit_m: float
+    undistort: bool
+    raw_intrinsics: Any
+
+
+def _intrinsics(path: Path, idx: _Index, topic: str | None, image_topic: str) -> Any:
+    from dynarend_data.geometry.cameras import CameraIntrinsics
+    from dynarend_data.ingest.calibration import intrinsics_from_camera_info
+
+    first = idx.first[image_topic]
+    if topic is None:
+        raise IngestError(f"{path}: no camera_info topic for {image_topic} (expected one in the topic map)")
+    if topic not in idx.first:
+        raise IngestError(f"{path}: topic {topic} has no CameraInfo message")
+    K: CameraIntrinsics = intrinsics_from_camera_info(idx.first[topic], topic=topic)
+    h, w = _image_size(first)
+    if (h, w) != (-1, -1) and (K.width, K.height) != (w, h):
+        raise IngestError(
+            f"{path}: topic {image_topic}: image size {w}x{h} does not match {topic} "
+            f"({K.width}x{K.height})"
+        )
+    return K
+
+
+def _image_size(msg: Any) -> tuple[int, int]:
+    if hasattr(msg, "height") and hasattr(msg, "width"):
+        return int(msg.height), int(msg.width)
+    return -1, -1  # compressed: known after decoding
+
+
+def _plan(path: Path, tmap: TopicMap, idx: _Index, opts: RosbagOptions) -> SourceEpisode:
+    tf = idx.tf
+    for calib in opts.calibration:  # --calib files: poses join the tf tree as static transforms
+        calib.add_to(tf)
+    cams: list[_Camera] = []
+    for name, ct in tmap.cameras.items():
+        K = _intrinsics(path, idx, ct.camera_info, ct.rgb)
+        frame_id = (ct.frame_id or str(idx.first[ct.rgb].header.frame_id)).lstrip("/")
+        reg = None
+        if ct.depth:
+            dK = K
+            if ct.depth_camera_info and ct.depth_camera_info in idx.first:
+                dK = _intrinsics(path, idx, ct.depth_camera_info, ct.depth)
+            depth_frame = str(idx.first[ct.depth].header.frame_id).lstrip("/")
+            T_color_depth = np.eye(4)
+            if ct.depth_to_color and ct.depth_to_color in idx.first:
+                T_color_depth = _transform_msg(idx.first[ct.depth_to_color])
+            elif depth_frame and depth_frame != frame_id and tf.can_transform(frame_id, depth_frame):
+                T_color_depth = tf.lookup(frame_id, depth_frame, idx.stamps[ct.depth][0])
+            if dK != K or not np.allclose(T_color_depth, np.eye(4), atol=1e-12):
+                reg = (dK, K, T_color_depth)
+        for calib in opts.calibration:  # intrinsics from a calibration file override camera_info
+            entry = _calib_entry(calib, name, ct.rgb, frame_id)
+            if entry is not None and entry.intrinsics is not None:
+                K = entry.intrinsics
+        stored = K.without_distortion() if opts.undistort and K.is_distorted else K
+        cams.append(_Camera(name, CameraInfo(name, stored, None, ct.depth is not None), ct.rgb, ct.depth, frame_id,
+                            reg, ct.depth_unit_m, opts.undistort and K.is_distorted, K))
+
+    # ---- reference times
+    warnings: list[str] = []
+    robot_topic = tmap.robot.joint_states
+    if cams:
+        ref_cam = next(c for c in cams if c.name == (tmap.reference or cams[0].name))
+        ref_stamps = np.asarray(idx.stamps[ref_cam.rgb], np.int64)
+        ref_logs = np.asarray(idx.logs[ref_cam.rgb], np.int64)
+    else:
+        if not idx.joint_t:
+            raise IngestError(f"{path}: no camera and no joint state messages: nothing to ingest")
+        ref_stamps = np.asarray(idx.joint_t, np.int64)
+        ref_logs = np.asarray(idx.logs[robot_topic], np.int64) if robot_topic else ref_stamps
+        _check_monotonic(path, robot_topic or "joint states", ref_stamps)
+    if tmap.rate_hz:
+        starts = [idx.stamps[t][0] for c in cams for t in (c.rgb, c.depth) if t] or [int(ref_stamps[0])]
+        ends = [idx.stamps[t][-1] for c in cams for t in (c.rgb, c.depth) if t] or [int(ref_stamps[-1])]
+        t0, t1 = max(starts), min(ends)
+        period = NS / tmap.rate_hz
+        times = np.round(t0 + np.arange(int(np.floor((t1 - t0) / period + 1e-9)) + 1) * period).astype(np.int64)
+        rate = float(tmap.rate_hz)
+    else:
+        times = ref_stamps.copy()
+        period = float(np.median(np.diff(times))) if len(times) > 1 else NS / 30.0
+        rate = NS / period
+    tol_ns = (tmap.tolerance_ms * 1e6) if tmap.tolerance_ms else period / 2.0
+    ref_latency = float(np.median(ref_logs - ref_stamps))
+
+    keep = np.ones(len(times), bool)
+    matches: dict[str, np.ndarray] = {}
+    reports: dict[str, StreamReport] = {}
+    offsets_ns: dict[str, float] = {}
+    for cam in cams:
+        for topic in (cam.rgb, cam.depth):
+            if not topic:
+                continue
+            stamps = np.asarray(idx.stamps[topic], np.int64)
+            logs = np.asarray(idx.logs[topic], np.int64)
+            offset = ref_latency - float(np.median(logs - stamps))
+            offsets_ns[topic] = offset
+            if abs(offset) > tol_ns:
+                warnings.append(
+                    f"{topic}: its clock appears offset by {offset / 1e6:+.1f} ms from the reference "
+                    f"{ref_cam.rgb} (from log time - header stamp), more than the matching tolerance "
+                    f"{tol_ns / 1e6:.1f} ms; "
+                    + ("subtracted before matching" if tmap.clock_offsets == "correct"
+                       else "frames may be paired with the wrong neighbours: set clock_offsets: correct in the "
+                            "topic map to subtract it")
+                )
+            if tmap.clock_offsets == "correct":
+                stamps = stamps - round(offset)
+            pick, dt = _nearest(stamps, times)
+            keep &= np.abs(dt) <= tol_ns
+            matches[topic] = pick
+    # ---- robot state coverage
+    joint_t = np.asarray(idx.joint_t, np.int64)
+    if len(joint_t):
+        _check_monotonic(path, robot_topic or "joint states", joint_t)
+        keep &= (times >= joint_t[0] - tol_ns) & (times <= joint_t[-1] + tol_ns)
+    if not keep.any():
+        raise IngestError(
+            f"{path}: no frame has a complete set of streams within {tol_ns / 1e6:.1f} ms "
+            f"(reference {len(times)} stamps); check the topic map or raise tolerance_ms"
+        )
+    times = times[keep]
+    for topic in list(matches):
+        matches[topic] = matches[topic][keep]
+        stamps = np.asarray(idx.stamps[topic], np.int64)
+        shift = round(offsets_ns[topic]) if tmap.clock_offsets == "correct" else 0
+        dt = np.abs(stamps[matches[topic]] - shift - times) / 1e6
+        used = len(np.unique(matches[topic]))
+        reports[topic] = StreamReport(
+            seen=len(stamps), kept=used, dropped=len(stamps) - used, max_offset_ms=float(dt.max()),
+            median_offset_ms=float(np.median(dt)), clock_offset_ms=round(offsets_ns[topic] / 1e6, 3),
+        )
+
+    # ---- robot state at frame times
+    state = _robot_state(path, tmap, idx, times, reports, ref_latency)
+    # ---- camera poses
+    base = tmap.base_frame or _root_frame(tf, [c.frame_id for c in cams] + ([tmap.robot.ee_frame] if
+                                                                              tmap.robot.ee_frame else []))
+    poses: dict[str, np.ndarray] = {}
+    for i, cam in enumerate(cams):
+        if base is None or not tf.can_transform(base, cam.frame_id):
+            raise IngestError(
+                f"{path}: camera {cam.name}: no transform from {base or 'the base frame'} to its frame "
+                f"{cam.frame_id!r} in /tf or /tf_static (known frames: {', '.join(sorted(tf.frames())) or 'none'}); "
+                f"pass --calib FILE or set base_frame in the topic map"
+            )
+        cam_t = np.asarray(idx.stamps[cam.rgb], np.int64)[matches[cam.rgb]]
+        T_all = tf.lookup_many(base, cam.frame_id, cam_t)
+        if np.abs(T_all - T_all[0]).max() < 1e-9:
+            cams[i].info = CameraInfo(cam.name, cam.info.intrinsics, T_all[0], cam.info.has_depth)
+        else:
+            poses[cam.name] = T_all
+
+    instruction = opts.instruction or tmap.instruction or idx.instruction or ""
+    cam_infos = [c.info for c in cams]
+    sync = {**reports}
+    frames = _stream(path, cams, matches, times, state, poses)
+    return SourceEpisode(
+        episode_id="",
+        source_path=str(path),
+        source_kind="",
+        cameras=cam_infos,
+        joint_names=state["joint_names"],
+        frame_count=len(times),
+        frame_rate_hz=rate,
+        frames=frames,
+        instruction=instruction,
+        base_frame=base or "base",
+        ee_frame=tmap.robot.ee_frame or "",
+        sync=sync,
+        warnings=warnings,
+    )
+
+
+def _transform_msg(msg: Any) -> np.ndarray:
+    from dynarend_data.geometry.se3 import make_transform, quat_xyzw_to_matrix
+
+    tr = getattr(msg, "transform", msg)
+    t, q = tr.translation, tr.rotation
+    return make_transform(quat_xyzw_to_matrix(np.array([q.x, q.y, q.z, q.w])), np.array([t.x, t.y, t.z]))
+
+
+def _root_frame(tf: Any, frames: list[str]) -> str | None:
+    """The root of the tf tree holding the first known frame of ``frames``."""
+    for f in frames:
+        if f in tf.frames():
+            while tf.parent(f) is not None:
+                f = tf.parent(f)
+            return f
+    return None
+
+
+def _calib_entry(calib: Any, name: str, topic: str, frame_id: str) -> Any:
+    """The entry of a calibration file for a camera (by name, image topic or frame), or None."""
+    for key in (name, topic, frame_id):
+        try:
+            return calib.camera(key)
+        except CalibrationError:
+            continue
+    return None
+
+
+def _robot_state(
+    path: Path, tmap: TopicMap, idx: _Index, times: np.ndarray, reports: dict[str, StreamReport], ref_latency: float
+) -> dict[str, Any]:
+    out: dict[str, Any] = {"joint_names": [], "joint_pos": None, "joint_vel": None, "ee_pose": None,
+                           "gripper_open": None}
+    r = tmap.robot
+    if idx.joint_msgs:
+        names_all = [str(n) for n in idx.joint_msgs[0].name]
+        gripper = r.gripper_joints or [n for n in names_all if "finger" in n.lower() or "gripper" in n.lower()]
+        arm = r.joints or [n for n in names_all if n not in gripper]
+        missing = [n for n in arm + gripper if n not in names_all]
+        if missing:
+            raise IngestError(f"{path}: topic {r.joint_states}: joint {missing[0]!r} of the topic map is not in its "
+                              f"names ({', '.join(names_all)})")
+        col = {n: i for i, n in enumerate(names_all)}
+        t = np.asarray(idx.joint_t, np.int64)
+        pos = np.full((len(t), len(names_all)), np.nan)
+        vel = np.full((len(t), len(names_all)), np.nan)
+        for k, m in enumerate(idx.joint_msgs):
+            names = [str(n) for n in m.name]
+            p = np.asarray(m.position, float)
+            v = np.asarray(m.velocity, float)
+            if names != names_all:
+                order = [names.index(n) if n in names else -1 for n in names_all]
+                p = np.array([p[o] if o >= 0 and o < len(p) else np.nan for o in order])
+                v = np.array([v[o] if o >= 0 and o < len(v) else np.nan for o in order]) if len(v) else v
+            if len(p) == len(names_all):
+                pos[k] = p
+            if len(v) == len(names_all):
+                vel[k] = v
+        ts = t / NS
+        arm_cols = [col[n] for n in arm]
+        P = pos[:, arm_cols]
+        if np.isnan(P).all(axis=0).any():
+            raise IngestError(f"{path}: topic {r.joint_states}: no positions for some arm joints")
+        V = vel[:, arm_cols]
+        if np.isnan(V).any():  # velocities absent: finite differences of the positions
+            V = np.gradient(P, ts, axis=0) if len(ts) > 1 else np.zeros_like(P)
+        tq = times / NS
+        out["joint_names"] = arm
+        out["joint_pos"] = np.stack([np.interp(tq, ts, P[:, j]) for j in range(P.shape[1])], 1)
+        out["joint_vel"] = np.stack([np.interp(tq, ts, V[:, j]) for j in range(V.shape[1])], 1)
+        if gripper and not r.gripper_bool_topic:
+            width = np.nansum(pos[:, [col[n] for n in gripper]], axis=1)
+            state = _gripper_hysteresis(width, r.gripper_hysteresis_m)
+            held = np.clip(np.searchsorted(t, times, side="right") - 1, 0, len(t) - 1)
+            out["gripper_open"] = state[held]
+        logs = np.asarray(idx.logs.get(r.joint_states or "", []), np.int64)
+        offset = ref_latency - float(np.median(logs - t)) if len(logs) == len(t) and len(t) else 0.0
+        dt = np.abs(t[np.clip(np.searchsorted(t, times), 0, len(t) - 1)] - times) / 1e6
+        reports[r.joint_states or "joint_states"] = StreamReport(
+            seen=len(t), kept=len(t), dropped=0, max_offset_ms=float(dt.max()), median_offset_ms=float(np.median(dt)),
+            clock_offset_ms=round(offset / 1e6, 3),
+        )
+    if r.gripper_bool_topic and idx.bools:
+        bt = np.asarray(idx.bool_t, np.int64)
+        held = np.clip(np.searchsorted(bt, times, side="right") - 1, 0, len(bt) - 1)
+        out["gripper_open"] = np.asarray(idx.bools, bool)[held]
+    if r.ee_pose_topic and idx.pose7:
+        out["ee_pose"] = _interp_pose7(np.asarray(idx.pose_t, np.int64), np.stack(idx.pose7), times)
+    elif r.ee_frame:
+        base = tmap.base_frame or _root_frame(idx.tf, [r.ee_frame]) or r.ee_frame
+        try:
+            T = idx.tf.lookup_many(base, r.ee_frame, times)
+        except CalibrationError as err:
+            raise IngestError(f"{path}: end-effector pose of {r.ee_frame!r}: {err}") from err
+        from dynarend_data.geometry.se3 import matrix_to_pose7
+
+        out["ee_pose"] = matrix_to_pose7(T)
+    return out
+
+
+def _gripper_hysteresis(width: np.ndarray, delta: float) -> np.ndarray:
+    """Open/closed from finger width: flips when the width moves ``delta`` away from its last extreme."""
+    state = np.empty(len(width), bool)
+    is_open = True
+    extreme = width[0] if len(width) else 0.0
+    for i, w in enumerate(width):
+        if is_open:
+            extreme = max(extreme, w)
+            if w < extreme - delta:
+                is_open, extreme = False, w
+        else:
+            extreme = min(extreme, w)
+            if w > extreme + delta:
+                is_open, extreme = True, w
+        state[i] = is_open
+    return state
+
+
+def _interp_pose7(t: np.ndarray, p7: np.ndarray, times: np.ndarray) -> np.ndarray:
+    from dynarend_data.geometry.se3 import slerp
+
+    j = np.clip(np.searchsorted(t, times), 1, len(t) - 1) if len(t) > 1 else np.zeros(len(times), int)
+    if len(t) == 1:
+        return np.repeat(p7[:1], len(times), 0)
+    t0, t1 = t[j - 1], t[j]
+    a = np.clip((times - t0) / np.maximum(t1 - t0, 1), 0.0, 1.0)
+    xyz = p7[j - 1, :3] * (1 - a)[:, None] + p7[j, :3] * a[:, None]
+    q = np.stack([slerp(p7[j0, 3:], p7[j1, 3:], float(aa)) for j0, j1, aa in zip(j - 1, j, a)])
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.where(q[:, 3:4] < 0, -1.0, 1.0)
+    return np.concatenate([xyz, q], 1)
+
+
+# ------------------------------------------------------------------------------------------------------ streaming
+def _decode(path: Path, reader: Any, conn: Any, raw: Any, cam: _Camera, is_depth: bool, index: int) -> np.ndarray:
+    from dynarend_data.ingest import decode
+
+    msg = reader.deserialize(raw, conn.msgtype)
+    where = f"message {index}"
+    if conn.msgtype.endswith("CompressedImage"):
+        arr = decode.decode_compressed(msg, topic=conn.topic)
+        encoding = str(msg.format).split(";")[0].strip() or ("16UC1" if arr.dtype == np.uint16 else "rgb8")
+    else:
+        arr = decode.decode_image(msg, topic=conn.topic)
+        encoding = str(msg.encoding)
+    if is_depth:
+        depth = decode.depth_to_metres(arr, encoding=encoding, topic=conn.topic, depth_unit_m=cam.depth_unit_m,
+                                       where=where)
+        if cam.depth_reg is not None:
+            from dynarend_data.ingest.register import register_depth
+
+            dK, cK, T = cam.depth_reg
+            if depth.shape != (dK.height, dK.width):
+                raise IngestError(f"{path}: topic {conn.topic} {where}: depth image {depth.shape[1]}x{depth.shape[0]}"
+                                  f" does not match its camera_info ({dK.width}x{dK.height})")
+            depth = register_depth(depth, dK, cK, T)
+        K = cam.raw_intrinsics
+        if depth.shape != (K.height, K.width):
+            raise IngestError(f"{path}: topic {conn.topic} {where}: depth image {depth.shape[1]}x{depth.shape[0]} "
+                              f"does not match the colour camera_info ({K.width}x{K.height})")
+        if cam.undistort:
+            depth, _ = K.undistort_image(depth, interpolation="nearest")
+        return np.ascontiguousarray(depth, dtype=np.float32)
+    rgb = decode.to_rgb(arr, topic=conn.topic)
+    K = cam.raw_intrinsics
+    if rgb.shape[:2] != (K.height, K.width):
+        raise IngestError(f"{path}: topic {conn.topic} {where}: image {rgb.shape[1]}x{rgb.shape[0]} does not match "
+                          f"its camera_info ({K.width}x{K.height})")
+    if cam.undistort:
+        rgb, _ = K.undistort_image(rgb, interpolation="linear")
+    return np.ascontiguousarray(rgb)
+
+
+def _stream(
+    path: Path,
+    cams: list[_Camera],
+    matches: dict[str, np.ndarray],
+    times: np.ndarray,
+    state: dict[str, Any],
+    poses: dict[str, np.ndarray],
+) -> Iterator[SyncedFrame]:
+    """Read the images again and yield complete frames in order (a generator: runs when consumed)."""
+    needs: dict[str, dict[int, list[int]]] = {}
+    for topic, pick in matches.items():
+        per: dict[int, list[int]] = {}
+        for f, m in enumerate(pick.tolist()):
+            per.setdefault(m, []).append(f)
+        needs[topic] = per
+    by_topic = {c.rgb: (c, False) for c in cams} | {c.depth: (c, True) for c in cams if c.depth}
+    required = {t for t in needs}
+    pending: dict[int, dict[str, np.ndarray]] = {}
+    next_frame = 0
+    n = len(times)
+
+    def frame(i: int, images: dict[str, np.ndarray]) -> SyncedFrame:
+        rgb = {c.name: images[c.rgb] for c in cams}
+        depth = {c.name: images[c.depth] for c in cams if c.depth}
+        go = state["gripper_open"]
+        return SyncedFrame(
+            t_ns=int(times[i]),
+            rgb=rgb,
+            depth_m=depth,
+            T_base_cam={name: T[i] for name, T in poses.items()},
+            joint_pos=None if state["joint_pos"] is None else state["joint_pos"][i],
+            joint_vel=None if state["joint_vel"] is None else state["joint_vel"][i],
+            ee_pose=None if state["ee_pose"] is None else state["ee_pose"][i],
+            gripper_open=None if go is None else bool(go[i]),
+        )
+
+    if not cams:
+        for i in range(n):
+            yield frame(i, {})
+        return
+    counters = {t: 0 for t in required}
+    try:
+        with _reader(path) as reader:
+            conns = [c for c in reader.connections if c.topic in required]
+            for conn, _, raw in reader.messages(connections=conns):
+                topic = conn.topic
+                k = counters[topic]
+                counters[topic] = k + 1
+                targets = needs[topic].get(k)
+                if not targets:
+                    continue
+                cam, is_depth = by_topic[topic]
+                arr = _decode(path, reader, conn, raw, cam, is_depth, k)
+                for f in targets:
+                    pending.setdefault(f, {})[topic] = arr
+                while next_frame < n and len(pending.get(next_frame, {})) == len(required):
+                    yield frame(next_frame, pending.pop(next_frame))
+                    next_frame += 1
+    except DynarendError:
+        raise
+    except _read_errors() as err:
+        raise IngestError(f"{path}: reading images failed ({type(err).__name__}: {err})") from err
+    if next_frame < n:
+        raise IngestError(f"{path}: the recording ended before frame {next_frame} of {n} was complete "
+                          f"(truncated recording?)")

@@ -1,0 +1,669 @@
+"""Write and read the episode store: ``DATASET/episodes/<id>/`` with ``episode.zarr/`` and ``episode.json``.
+
+:func:`write_episode` streams a :class:`~dynarend_data.ingest.types.SourceEpisode` into a Zarr v3 store, one frame
+per image chunk, and writes the manifest last, all inside a temporary sibling folder renamed into place at the end,
+so a reader never sees a half-written episode. :class:`EpisodeReader` reads one back; :func:`list_episodes` finds the
+finished episodes of a dataset.
+
+On-disk layout of ``episode.zarr`` (group attributes ``format = "dynarend.episode_store"``, ``format_version = 1``,
+``depth_scale``, ``frame_count``, ``depth_overflow_px``):
+
+* ``rgb/<cam>``: (T, H, W, 3) uint8, chunks (1, H, W, 3), blosc lz4 + bitshuffle.
+* ``depth/<cam>``: (T, H, W) uint16 = round(metres / depth_scale), 0 = no measurement, chunks (1, H, W), blosc
+  lz4 + bitshuffle (cameras with depth only).
+* ``poses/<cam>``: (T, 4, 4) float64 ``T_base_cam`` per frame (moving cameras only), one chunk.
+* ``state/t_ns`` (T,) int64; ``state/ee_pose`` (T, 7) float64 xyz + quat xyzw in the base frame (NaN rows where the
+  source had none); ``state/gripper_open`` (T,) uint8, 1 open, 0 closed, 255 unknown; ``state/joint_pos`` and
+  ``state/joint_vel`` (T, J) float64 (only when the source has joints; NaN velocity rows where it had none).
+  State arrays are one chunk each (zstd).
+
+Zarr is imported inside the functions that need it, so importing this module is cheap.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import queue
+import threading
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from dynarend_data.errors import FormatError, IngestError
+from dynarend_data.formats.common import CameraCalibration
+from dynarend_data.formats.episode import EpisodeCamera, EpisodeManifest, EpisodeRobot, EpisodeSource, StreamSync
+from dynarend_data.ingest.types import CameraInfo, SourceEpisode, SyncedFrame
+from dynarend_data.io import atomic_output
+from dynarend_data.progress import track
+
+if TYPE_CHECKING:
+    from dynarend_data.geometry.cameras import CameraIntrinsics
+
+__all__ = [
+    "GRIPPER_UNKNOWN",
+    "STORE_FORMAT",
+    "STORE_NAME",
+    "STORE_VERSION",
+    "EpisodeReader",
+    "list_episodes",
+    "write_episode",
+]
+
+log = logging.getLogger(__name__)
+
+STORE_FORMAT = "dynarend.episode_store"
+STORE_VERSION = 1
+STORE_NAME = "episode.zarr"
+GRIPPER_UNKNOWN = 255
+_DEPTH_MAX = int(np.iinfo(np.uint16).max)
+_QUEUE_BATCHES = 2
+
+
+# ---------------------------------------------------------------------------------------------------- writing
+
+
+def _image_codec() -> Any:
+    """Return the lossless codec for image arrays: blosc lz4 with bitshuffle (fastest with a good ratio here)."""
+    from zarr.codecs import BloscCodec
+
+    return BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle")
+
+
+def _check_id(episode_id: str) -> None:
+    """Refuse an episode id that is not a plain, visible folder name."""
+    if not episode_id or episode_id in (".", "..") or episode_id.startswith(".") or any(c in episode_id for c in "/\\"):
+        raise IngestError(
+            f"episode_id: expected a plain folder name (no '/', '\\', not starting with '.'), found {episode_id!r}"
+        )
+
+
+def depth_to_units(depth_m: np.ndarray, depth_scale: float) -> tuple[np.ndarray, int]:
+    """Quantise metric depth to uint16 units of ``depth_scale`` metres.
+
+    Values are rounded to the nearest unit. Zero, negative and non-finite values become 0 (no measurement), as do
+    positive values below half a unit; values beyond 65535 units become 0 and are counted.
+
+    Args:
+        depth_m: (H, W) depth in metres (any real dtype), 0 = no measurement.
+        depth_scale: metres per unit.
+
+    Returns:
+        The (H, W) uint16 image and the number of pixels that overflowed.
+    """
+    units = np.asarray(depth_m, dtype=np.float64) / depth_scale
+    np.rint(units, out=units)
+    valid = (units >= 0) & (units <= _DEPTH_MAX)  # False for NaN and infinities
+    n_over = 0
+    if not valid.all():
+        n_over = int(np.count_nonzero(units > _DEPTH_MAX))  # +inf included
+        units[~valid] = 0.0
+    return units.astype(np.uint16), n_over
+
+
+@dataclass
+class _Batch:
+    """Frames ``start .. start + n`` of every image array, filled by the caller and written by the writer thread."""
+
+    start: int
+    n: int
+    arrays: dict[str, np.ndarray]
+
+
+@dataclass
+class _Layout:
+    """The image arrays of the episode (key -> per-frame shape and dtype)."""
+
+    cameras: list[CameraInfo]
+    frame_count: int
+    joints: int
+    image_shapes: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    image_dtypes: dict[str, type] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for cam in self.cameras:
+            H, W = cam.intrinsics.height, cam.intrinsics.width
+            self.image_shapes[f"rgb/{cam.name}"] = (H, W, 3)
+            self.image_dtypes[f"rgb/{cam.name}"] = np.uint8
+            if cam.has_depth:
+                self.image_shapes[f"depth/{cam.name}"] = (H, W)
+                self.image_dtypes[f"depth/{cam.name}"] = np.uint16
+
+    def new_batch(self, start: int, n: int) -> _Batch:
+        """Allocate the buffers of one batch of ``n`` frames starting at frame ``start``."""
+        arrays: dict[str, np.ndarray] = {
+            k: np.empty((n, *s), dtype=self.image_dtypes[k]) for k, s in self.image_shapes.items()
+        }
+        return _Batch(start, n, arrays)
+
+
+class _Writer:
+    """A background thread that writes batches to the Zarr arrays, one slice assignment per array per batch.
+
+    The queue is bounded (``_QUEUE_BATCHES`` batches), so the caller blocks when it decodes faster than the writer
+    compresses, and memory stays bounded. After an error the thread keeps draining the queue (so the caller never
+    blocks forever) and the caller re-raises it at its next :meth:`put` or at :meth:`finish`.
+    """
+
+    def __init__(self, arrays: Mapping[str, Any], store: Path) -> None:
+        self._arrays = arrays
+        self._store = store
+        self._queue: queue.Queue[_Batch | None] = queue.Queue(maxsize=_QUEUE_BATCHES)
+        self._cancel = threading.Event()
+        self.error: BaseException | None = None
+        self._failed_key = ""
+        self._thread = threading.Thread(target=self._run, name="episode-store-writer", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            batch = self._queue.get()
+            if batch is None:
+                return
+            if self.error is not None or self._cancel.is_set():
+                continue
+            key = ""
+            try:
+                s, e = batch.start, batch.start + batch.n
+                for key, data in batch.arrays.items():
+                    self._arrays[key][s:e] = data
+            except BaseException as err:
+                self.error = err
+                self._failed_key = key
+
+    def _raise(self) -> None:
+        err = self.error
+        if err is None:
+            return
+        raise IngestError(f"{self._store}: writing array {self._failed_key!r}: {type(err).__name__}: {err}") from err
+
+    def put(self, batch: _Batch) -> None:
+        """Hand a batch to the writer (blocks while the queue is full); raises the writer's error if it failed."""
+        self._raise()
+        self._queue.put(batch)
+
+    def finish(self) -> None:
+        """Wait until every batch is written; raises the writer's error if it failed."""
+        self._queue.put(None)
+        self._thread.join()
+        self._raise()
+
+    def abort(self) -> None:
+        """Stop the writer without writing what is still queued, and wait for it (safe to call after finish)."""
+        self._cancel.set()
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+
+
+def _frame_error(i: int, what: str) -> IngestError:
+    return IngestError(f"frame {i}: {what}")
+
+
+def _fill_frame(
+    frame: SyncedFrame,
+    i: int,
+    j: int,
+    batch: _Batch,
+    layout: _Layout,
+    depth_scale: float,
+    overflow: dict[str, int],
+    poses: dict[str, np.ndarray],
+) -> None:
+    """Validate frame ``i``; copy its images into row ``j`` of ``batch`` and moving-camera poses into ``poses``."""
+    known = {c.name for c in layout.cameras}
+    for kind, d in (("rgb", frame.rgb), ("depth", frame.depth_m), ("T_base_cam", frame.T_base_cam)):
+        extra = sorted(set(d) - known)
+        if extra:
+            raise _frame_error(i, f"{kind} for unknown camera(s) {extra}; expected only {sorted(known)}")
+    for cam in layout.cameras:
+        name, H, W = cam.name, cam.intrinsics.height, cam.intrinsics.width
+        rgb = frame.rgb.get(name)
+        if rgb is None:
+            raise _frame_error(i, f"camera {name!r}: expected an rgb image, found none (has {sorted(frame.rgb)})")
+        rgb = np.asarray(rgb)
+        if rgb.dtype != np.uint8:
+            raise _frame_error(i, f"camera {name!r}: expected rgb of dtype uint8, found {rgb.dtype}")
+        if rgb.shape != (H, W, 3):
+            raise _frame_error(
+                i, f"camera {name!r}: expected rgb of shape ({H}, {W}, 3) from its intrinsics, found {rgb.shape}"
+            )
+        batch.arrays[f"rgb/{name}"][j] = rgb
+        if cam.has_depth:
+            depth = frame.depth_m.get(name)
+            if depth is None:
+                raise _frame_error(
+                    i, f"camera {name!r}: expected a depth image, found none (has {sorted(frame.depth_m)})"
+                )
+            depth = np.asarray(depth)
+            if depth.shape != (H, W):
+                raise _frame_error(
+                    i, f"camera {name!r}: expected depth of shape ({H}, {W}) from its intrinsics, found {depth.shape}"
+                )
+            if not (np.issubdtype(depth.dtype, np.floating) or np.issubdtype(depth.dtype, np.integer)):
+                raise _frame_error(i, f"camera {name!r}: expected depth in metres (a real dtype), found {depth.dtype}")
+            units, n_over = depth_to_units(depth, depth_scale)
+            batch.arrays[f"depth/{name}"][j] = units
+            overflow[name] += n_over
+        if cam.moving:
+            T = frame.T_base_cam.get(name)
+            if T is None:
+                raise _frame_error(i, f"camera {name!r} moves: expected its T_base_cam, found none")
+            T = np.asarray(T, dtype=np.float64)
+            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                raise _frame_error(i, f"camera {name!r}: expected a finite (4, 4) T_base_cam, found shape {T.shape}")
+            poses[name][i] = T
+
+
+def _state_vector(value: np.ndarray | None, n: int, what: str, i: int, required: bool) -> np.ndarray:
+    """Return ``value`` as a (n,) float64 vector, NaNs when it is None and not ``required``."""
+    if value is None:
+        if required:
+            raise _frame_error(i, f"expected {what} of shape ({n},), found none")
+        return np.full(n, np.nan)
+    v = np.asarray(value, dtype=np.float64)
+    if v.shape != (n,):
+        raise _frame_error(i, f"expected {what} of shape ({n},), found {v.shape}")
+    return v
+
+
+def _manifest(src: SourceEpisode, depth_scale: float, source_sha256: str) -> EpisodeManifest:
+    """Build the episode manifest from the source's static facts (IngestError naming the field on bad values)."""
+    from pydantic import ValidationError as PydanticValidationError
+
+    from dynarend_data.formats.base import describe_validation_error
+
+    cameras: dict[str, EpisodeCamera] = {}
+    for cam in src.cameras:
+        try:
+            calib = CameraCalibration(**cam.intrinsics.to_dict())
+            T = None if cam.T_base_cam is None else np.asarray(cam.T_base_cam, dtype=np.float64).tolist()
+            cameras[cam.name] = EpisodeCamera(
+                calibration=calib,
+                T_base_cam=T,
+                poses_key=f"poses/{cam.name}" if cam.moving else None,
+                depth_scale=depth_scale,
+                rgb_key=f"rgb/{cam.name}",
+                depth_key=f"depth/{cam.name}" if cam.has_depth else None,
+            )
+        except PydanticValidationError as err:
+            raise IngestError(f"camera {cam.name!r}: {describe_validation_error(err)}") from err
+    try:
+        return EpisodeManifest(
+            id=src.episode_id,
+            instruction=src.instruction,
+            source=EpisodeSource(path=str(src.source_path), sha256=source_sha256, kind=src.source_kind),
+            frame_rate_hz=src.frame_rate_hz,
+            frame_count=src.frame_count,
+            cameras=cameras,
+            robot=EpisodeRobot(joint_names=list(src.joint_names), base_frame=src.base_frame, ee_frame=src.ee_frame),
+            sync={
+                name: StreamSync(
+                    seen=r.seen, kept=r.kept, dropped=r.dropped, max_offset_ms=r.max_offset_ms,
+                    median_offset_ms=r.median_offset_ms, clock_offset_ms=r.clock_offset_ms,
+                )
+                for name, r in src.sync.items()
+            },
+        )
+    except PydanticValidationError as err:
+        raise IngestError(f"episode {src.episode_id!r}: {describe_validation_error(err)}") from err
+
+
+def write_episode(
+    src: SourceEpisode,
+    episodes_dir: Path,
+    *,
+    overwrite: bool = False,
+    depth_scale: float = 0.001,
+    batch_frames: int = 8,
+    source_sha256: str = "",
+) -> EpisodeManifest:
+    """Write ``src`` as ``episodes_dir/<src.episode_id>/`` (``episode.zarr/`` then ``episode.json``), atomically.
+
+    Frames are consumed one at a time from ``src.frames``, validated, buffered ``batch_frames`` at a time and handed
+    to a background writer thread through a queue of at most two batches, so decoding (the caller's iterator) and
+    compression (Zarr's codec pool, fed by the writer) overlap, and memory stays bounded by a few batches whatever
+    the episode's length. Robot state, a few numbers per frame, is kept in memory and written once at the end.
+
+    Everything is written into a temporary sibling folder (``.<id>.XXXX.partial``, made by
+    :func:`dynarend_data.io.atomic_output`), the manifest last, and the folder is renamed to ``<id>`` at the end;
+    on any exception (the frame iterator's included, which propagate unchanged) the folder is removed.
+
+    Depth pixels beyond 65535 units are stored as 0; their count per camera is in the store's ``depth_overflow_px``
+    attribute and, when non-zero, a line appended to ``src.warnings`` (and logged).
+
+    Args:
+        src: the episode (its ``frames`` iterator is consumed).
+        episodes_dir: the dataset's ``episodes/`` folder (created when missing).
+        overwrite: replace an existing ``episodes_dir/<id>``.
+        depth_scale: metres per uint16 depth unit (0.001: millimetres, up to 65.535 m).
+        batch_frames: frames per write call.
+        source_sha256: sha256 of the recording, stored in the manifest.
+
+    Returns:
+        The manifest written.
+
+    Raises:
+        IngestError: the episode exists and ``overwrite`` is false; a frame is missing a camera's image, has an image
+            of the wrong shape or dtype, a non-increasing ``t_ns``; the iterator yields more or fewer frames than
+            ``src.frame_count``; writing failed.
+    """
+    import zarr
+
+    episodes_dir = Path(episodes_dir)
+    _check_id(src.episode_id)
+    if not (math.isfinite(depth_scale) and depth_scale > 0):
+        raise IngestError(f"depth_scale: expected a finite positive number of metres per unit, found {depth_scale!r}")
+    if batch_frames < 1:
+        raise IngestError(f"batch_frames: expected a positive integer, found {batch_frames!r}")
+    if src.frame_count < 1:
+        raise IngestError(
+            f"episode {src.episode_id!r}: expected at least one frame, found frame_count {src.frame_count}"
+        )
+    names = [c.name for c in src.cameras]
+    if len(set(names)) != len(names):
+        raise IngestError(f"episode {src.episode_id!r}: expected unique camera names, found {names}")
+    target = episodes_dir / src.episode_id
+    if target.exists() and not overwrite:
+        raise IngestError(f"{target} exists (pass overwrite=True to replace it)")
+    manifest = _manifest(src, depth_scale, source_sha256)
+    T, J = src.frame_count, len(src.joint_names)
+    layout = _Layout(list(src.cameras), T, J)
+
+    finished = False
+    try:
+        with atomic_output(target, overwrite=overwrite, is_dir=True) as tmp:
+            store_path = tmp / STORE_NAME
+            try:
+                root = zarr.open_group(
+                    str(store_path),
+                    mode="w",
+                    attributes={"format": STORE_FORMAT, "format_version": STORE_VERSION, "depth_scale": depth_scale},
+                )
+                arrays: dict[str, Any] = {}
+                for key, shape in layout.image_shapes.items():
+                    group, name = key.split("/")
+                    arrays[key] = root.require_group(group).create_array(
+                        name,
+                        shape=(T, *shape),
+                        chunks=(1, *shape),
+                        dtype=layout.image_dtypes[key],
+                        compressors=_image_codec(),
+                        fill_value=0,
+                        # Every frame is written: skipping the all-fill check halves Zarr's time per chunk.
+                        config={"write_empty_chunks": True},
+                    )
+            except OSError as err:
+                raise IngestError(f"{store_path}: creating the Zarr store failed: {err}") from err
+            _stream(src, layout, arrays, root, store_path, depth_scale, batch_frames)
+            try:
+                manifest.save(tmp / EpisodeManifest.FILENAME)
+            except OSError as err:
+                raise IngestError(f"{tmp / EpisodeManifest.FILENAME}: writing the manifest failed: {err}") from err
+            finished = True
+    except FileExistsError as err:  # a concurrent writer created it after the check above
+        raise IngestError(f"{target} exists (pass overwrite=True to replace it)") from err
+    except OSError as err:
+        if not finished:  # the frame iterator's own error: not ours to wrap
+            raise
+        raise IngestError(f"{target}: moving the finished episode into place failed: {err}") from err
+    return manifest
+
+
+def _stream(
+    src: SourceEpisode,
+    layout: _Layout,
+    arrays: dict[str, Any],
+    root: Any,
+    store_path: Path,
+    depth_scale: float,
+    batch_frames: int,
+) -> None:
+    """Consume ``src.frames`` into the image arrays through the writer thread, then write poses and state."""
+    T, J = layout.frame_count, layout.joints
+    t_ns = np.zeros(T, dtype=np.int64)
+    ee_pose = np.full((T, 7), np.nan)
+    gripper = np.full(T, GRIPPER_UNKNOWN, dtype=np.uint8)
+    joint_pos = np.zeros((T, J))
+    joint_vel = np.zeros((T, J))
+    poses = {c.name: np.zeros((T, 4, 4)) for c in layout.cameras if c.moving}
+    overflow = {c.name: 0 for c in layout.cameras if c.has_depth}
+
+    writer = _Writer(arrays, store_path)
+    try:
+        batch: _Batch | None = None
+        i = 0
+        for frame in track(src.frames, f"writing {src.episode_id}", total=T):
+            if i >= T:
+                raise IngestError(f"frame {i}: expected {T} frames (src.frame_count), found more")
+            t = int(frame.t_ns)
+            if i > 0 and t <= t_ns[i - 1]:
+                raise _frame_error(i, f"expected t_ns increasing, found {t} after {int(t_ns[i - 1])} at frame {i - 1}")
+            if batch is None:
+                batch = layout.new_batch(i, min(batch_frames, T - i))
+            _fill_frame(frame, i, i - batch.start, batch, layout, depth_scale, overflow, poses)
+            t_ns[i] = t
+            if frame.ee_pose is not None:
+                ee_pose[i] = _state_vector(frame.ee_pose, 7, "ee_pose (xyz + quat xyzw)", i, True)
+            if frame.gripper_open is not None:
+                gripper[i] = 1 if frame.gripper_open else 0
+            if J:
+                joint_pos[i] = _state_vector(frame.joint_pos, J, "joint_pos", i, True)
+                joint_vel[i] = _state_vector(frame.joint_vel, J, "joint_vel", i, False)
+            i += 1
+            if i == batch.start + batch.n:
+                writer.put(batch)
+                batch = None
+        if i < T:
+            raise IngestError(
+                f"episode {src.episode_id!r}: expected {T} frames (src.frame_count), found {i}: the frames ended early"
+            )
+        writer.finish()
+    finally:
+        writer.abort()
+
+    small: dict[str, np.ndarray] = {f"poses/{name}": P for name, P in poses.items()}
+    small |= {"state/t_ns": t_ns, "state/ee_pose": ee_pose, "state/gripper_open": gripper}
+    if J:
+        small |= {"state/joint_pos": joint_pos, "state/joint_vel": joint_vel}
+    try:
+        for key, data in small.items():
+            group, name = key.split("/")
+            arr = root.require_group(group).create_array(
+                name, shape=data.shape, chunks=data.shape, dtype=data.dtype, fill_value=0
+            )
+            arr[...] = data
+        root.attrs.update({"frame_count": T, "depth_overflow_px": overflow})
+    except OSError as err:
+        raise IngestError(f"{store_path}: writing the state arrays failed: {err}") from err
+    for name, n in overflow.items():
+        if n:
+            msg = (
+                f"camera {name!r}: {n} depth pixels beyond {_DEPTH_MAX * depth_scale:g} m "
+                f"(uint16 at depth_scale {depth_scale:g}) stored as 0 (no measurement)"
+            )
+            src.warnings.append(msg)
+            log.warning("%s: %s", src.episode_id, msg)
+
+
+# ---------------------------------------------------------------------------------------------------- reading
+
+
+class EpisodeReader:
+    """Read one episode written by :func:`write_episode`: its manifest eagerly, its Zarr store lazily (read-only).
+
+    Shapes: ``rgb`` (H, W, 3) uint8 per frame; ``depth_m`` (H, W) float32 metres, 0 = no measurement; poses
+    (4, 4) float64 ``T_base_cam``.
+    """
+
+    def __init__(self, episode_dir: Path) -> None:
+        """Load ``episode_dir/episode.json``; FormatError when it is missing or invalid."""
+        self.path = Path(episode_dir)
+        self.manifest: EpisodeManifest = EpisodeManifest.load(self.path / EpisodeManifest.FILENAME)
+        self._root: Any = None
+        self._state: dict[str, np.ndarray] | None = None
+        self._poses: dict[str, np.ndarray] = {}
+
+    def __repr__(self) -> str:
+        return f"EpisodeReader({str(self.path)!r}, frames={self.frame_count}, cameras={self.cameras})"
+
+    # ------------------------------------------------------------------------------------------- the manifest
+    @property
+    def id(self) -> str:
+        """The episode's id."""
+        return self.manifest.id
+
+    @property
+    def frame_count(self) -> int:
+        """Number of frames T."""
+        return self.manifest.frame_count
+
+    def __len__(self) -> int:
+        return self.frame_count
+
+    @property
+    def cameras(self) -> list[str]:
+        """Camera names, in the order they were written."""
+        return list(self.manifest.cameras)
+
+    def _camera(self, cam: str) -> EpisodeCamera:
+        try:
+            return self.manifest.cameras[cam]
+        except KeyError:
+            raise KeyError(f"episode {self.id!r} has no camera {cam!r}; it has {self.cameras}") from None
+
+    def intrinsics(self, cam: str) -> CameraIntrinsics:
+        """Return the intrinsics of camera ``cam``'s stored images."""
+        from dynarend_data.geometry.cameras import CameraIntrinsics
+
+        return CameraIntrinsics.from_dict(self._camera(cam).calibration.model_dump())
+
+    # --------------------------------------------------------------------------------------------- the store
+    @property
+    def root(self) -> Any:
+        """The Zarr group, opened read-only on first use (FormatError when it is missing or of another format)."""
+        if self._root is None:
+            import zarr
+
+            path = self.path / self.manifest.store
+            try:
+                root = zarr.open_group(str(path), mode="r")
+            except (FileNotFoundError, ValueError, KeyError) as err:
+                raise FormatError(f"{path}: cannot open the episode's Zarr store: {err}") from err
+            fmt, version = root.attrs.get("format"), root.attrs.get("format_version")
+            if fmt != STORE_FORMAT:
+                raise FormatError(f"{path}: attribute 'format': expected {STORE_FORMAT!r}, found {fmt!r}")
+            if not isinstance(version, int) or version > STORE_VERSION or version < 1:
+                raise FormatError(
+                    f"{path}: attribute 'format_version': expected at most {STORE_VERSION}, found {version!r}"
+                )
+            self._root = root
+        return self._root
+
+    def _array(self, key: str) -> Any:
+        try:
+            return self.root[key]
+        except KeyError as err:
+            raise FormatError(f"{self.path / self.manifest.store}: missing array {key!r}") from err
+
+    def _check_index(self, i: int) -> int:
+        i = int(i)
+        if i < 0:
+            i += self.frame_count
+        if not 0 <= i < self.frame_count:
+            raise IndexError(f"frame {i}: out of range for episode {self.id!r} with {self.frame_count} frames")
+        return i
+
+    def _index(self, i: int | slice) -> int | slice:
+        return i if isinstance(i, slice) else self._check_index(i)
+
+    def rgb(self, cam: str, i: int | slice) -> np.ndarray:
+        """Return frame ``i`` of camera ``cam`` as (H, W, 3) uint8, or frames ``i`` (a slice) as (n, H, W, 3)."""
+        return np.asarray(self._array(self._camera(cam).rgb_key)[self._index(i)])
+
+    def depth_units(self, cam: str, i: int | slice) -> np.ndarray:
+        """Return the stored uint16 depth, (H, W) or (n, H, W) for a slice; metres = units * depth_scale."""
+        key = self._camera(cam).depth_key
+        if key is None:
+            raise KeyError(f"episode {self.id!r}: camera {cam!r} has no depth")
+        return np.asarray(self._array(key)[self._index(i)])
+
+    def depth_m(self, cam: str, i: int | slice) -> np.ndarray:
+        """Return depth in metres as float32, (H, W) or (n, H, W) for a slice; 0 = no measurement."""
+        units = self.depth_units(cam, i)
+        return (units.astype(np.float64) * self._camera(cam).depth_scale).astype(np.float32)
+
+    def T_base_cam(self, cam: str, i: int) -> np.ndarray:
+        """Return camera ``cam``'s (4, 4) pose in the base frame at frame ``i`` (the fixed pose for a fixed camera)."""
+        c = self._camera(cam)
+        i = self._check_index(i)
+        if c.T_base_cam is not None:
+            return np.array(c.T_base_cam, dtype=np.float64)
+        assert c.poses_key is not None
+        if cam not in self._poses:
+            self._poses[cam] = np.asarray(self._array(c.poses_key)[...])
+        return self._poses[cam][i].copy()
+
+    def state(self) -> dict[str, np.ndarray]:
+        """Return the robot state arrays as stored (copies).
+
+        Keys: ``t_ns`` (T,) int64; ``ee_pose`` (T, 7) float64 xyz + quat xyzw, NaN rows where unknown;
+        ``gripper_open`` (T,) uint8 as stored: 1 open, 0 closed, 255 (:data:`GRIPPER_UNKNOWN`) unknown; and, when the
+        episode has joints, ``joint_pos`` and ``joint_vel`` (T, J) float64 (NaN velocity rows where unknown).
+        """
+        if self._state is None:
+            sg = self._array("state")
+            self._state = {name: np.asarray(arr[...]) for name, arr in sg.arrays()}
+        return {k: v.copy() for k, v in self._state.items()}
+
+    def frame(self, i: int) -> SyncedFrame:
+        """Return frame ``i`` as a :class:`SyncedFrame` (depth dequantised; NaN-only state rows become None)."""
+        i = self._check_index(i)
+        st = self.state()
+        rgb, depth, poses = {}, {}, {}
+        for cam, c in self.manifest.cameras.items():
+            rgb[cam] = self.rgb(cam, i)
+            if c.depth_key is not None:
+                depth[cam] = self.depth_m(cam, i)
+            if c.poses_key is not None:
+                poses[cam] = self.T_base_cam(cam, i)
+        ee = st["ee_pose"][i]
+        g = int(st["gripper_open"][i])
+        jp = st["joint_pos"][i] if "joint_pos" in st else None
+        jv = st["joint_vel"][i] if "joint_vel" in st else None
+        return SyncedFrame(
+            t_ns=int(st["t_ns"][i]),
+            rgb=rgb,
+            depth_m=depth,
+            T_base_cam=poses,
+            joint_pos=jp,
+            joint_vel=None if jv is None or np.all(np.isnan(jv)) else jv,
+            ee_pose=None if np.all(np.isnan(ee)) else ee,
+            gripper_open=None if g == GRIPPER_UNKNOWN else bool(g),
+        )
+
+    def __iter__(self) -> Iterator[SyncedFrame]:
+        """Iterate over the frames in order."""
+        for i in range(self.frame_count):
+            yield self.frame(i)
+
+
+def list_episodes(dataset_dir: Path) -> list[Path]:
+    """Return the finished episode folders of a dataset: ``dataset_dir/episodes/<id>/`` with an ``episode.json``.
+
+    Temporary (``.``-prefixed) folders of writes in progress or interrupted are ignored. Sorted by name.
+    """
+    episodes = Path(dataset_dir) / "episodes"
+    if not episodes.is_dir():
+        return []
+    with contextlib.suppress(FileNotFoundError):
+        return sorted(
+            p
+            for p in episodes.iterdir()
+            if not p.name.startswith(".") and p.is_dir() and (p / EpisodeManifest.FILENAME).is_file()
+        )
+    return []
