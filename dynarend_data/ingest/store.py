@@ -303,8 +303,12 @@ def _manifest(src: SourceEpisode, depth_scale: float, source_sha256: str) -> Epi
             robot=EpisodeRobot(joint_names=list(src.joint_names), base_frame=src.base_frame, ee_frame=src.ee_frame),
             sync={
                 name: StreamSync(
-                    seen=r.seen, kept=r.kept, dropped=r.dropped, max_offset_ms=r.max_offset_ms,
-                    median_offset_ms=r.median_offset_ms, clock_offset_ms=r.clock_offset_ms,
+                    seen=r.seen,
+                    kept=r.kept,
+                    dropped=r.dropped,
+                    max_offset_ms=r.max_offset_ms,
+                    median_offset_ms=r.median_offset_ms,
+                    clock_offset_ms=r.clock_offset_ms,
                 )
                 for name, r in src.sync.items()
             },
@@ -374,9 +378,10 @@ def write_episode(
     T, J = src.frame_count, len(src.joint_names)
     layout = _Layout(list(src.cameras), T, J)
 
-    finished = False
+    entered = finished = False
     try:
         with atomic_output(target, overwrite=overwrite, is_dir=True) as tmp:
+            entered = True
             store_path = tmp / STORE_NAME
             try:
                 root = zarr.open_group(
@@ -405,9 +410,11 @@ def write_episode(
             except OSError as err:
                 raise IngestError(f"{tmp / EpisodeManifest.FILENAME}: writing the manifest failed: {err}") from err
             finished = True
-    except FileExistsError as err:  # a concurrent writer created it after the check above
-        raise IngestError(f"{target} exists (pass overwrite=True to replace it)") from err
     except OSError as err:
+        if not entered:
+            if isinstance(err, FileExistsError):  # a concurrent writer created it after the check above
+                raise IngestError(f"{target} exists (pass overwrite=True to replace it)") from err
+            raise IngestError(f"{target}: cannot create the temporary folder beside it: {err}") from err
         if not finished:  # the frame iterator's own error: not ours to wrap
             raise
         raise IngestError(f"{target}: moving the finished episode into place failed: {err}") from err

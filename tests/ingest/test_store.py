@@ -345,8 +345,9 @@ def test_reader_refuses_missing_or_invalid_manifest(tmp_path: Path) -> None:
         EpisodeReader(tmp_path)
 
 
-def test_list_episodes_ignores_partial_ones(written: tuple[Path, SourceEpisode, EpisodeManifest]) -> None:
-    episodes, _, _ = written
+def test_list_episodes_ignores_partial_ones(tmp_path: Path) -> None:
+    episodes = tmp_path / "episodes"
+    write_episode(synthetic_source(_frames()[:2]), episodes)
     (episodes / ".ep1.abcd.partial" / "ep1").mkdir(parents=True)
     (episodes / ".ep1.abcd.partial" / "episode.json").write_text("{}")
     (episodes / "ep2").mkdir()  # no manifest yet
@@ -384,3 +385,20 @@ def test_memory_is_bounded_by_a_few_batches() -> None:
     short, long = _peak_bytes(20), _peak_bytes(200)
     assert long < 1.3 * short, (short, long)
     assert long < 8e6, long  # a few batches, not 200 frames (200 frames are ~37 MB of images)
+
+
+def test_state_only_and_joint_less_episodes(tmp_path: Path) -> None:
+    frames = [SyncedFrame(t_ns=i * 1000, joint_pos=np.full(2, i / 10), joint_vel=np.zeros(2)) for i in range(50)]
+    src = SourceEpisode("arm", "kuka.bag", "ros1", [], ["a1", "a2"], 50, 100.0, iter(frames))
+    m = write_episode(src, tmp_path, batch_frames=8)
+    r = EpisodeReader(tmp_path / "arm")
+    assert m.cameras == {} and r.cameras == [] and r.frame_count == 50
+    st = r.state()
+    assert st["joint_pos"].shape == (50, 2) and st["joint_pos"][49].tolist() == [4.9, 4.9]
+    assert np.isnan(st["ee_pose"]).all() and (st["gripper_open"] == GRIPPER_UNKNOWN).all()
+
+    src = SourceEpisode("nojoints", "x", "ros2", [], [], 3, 10.0, iter([SyncedFrame(t_ns=t) for t in (1, 2, 3)]))
+    write_episode(src, tmp_path)
+    st = EpisodeReader(tmp_path / "nojoints").state()
+    assert sorted(st) == ["ee_pose", "gripper_open", "t_ns"] and st["t_ns"].tolist() == [1, 2, 3]
+    assert EpisodeReader(tmp_path / "nojoints").frame(0).joint_pos is None

@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import heapq
 import itertools
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -189,7 +189,12 @@ def build_messages(episode: SyntheticEpisodeLike, *, depth_encoding: str = "16UC
 
 
 def write_ros1(
-    episode: SyntheticEpisodeLike, out: Path, *, overwrite: bool = False, depth_encoding: str = "16UC1"
+    episode: SyntheticEpisodeLike,
+    out: Path,
+    *,
+    overwrite: bool = False,
+    depth_encoding: str = "16UC1",
+    messages: Iterable[RosMessage] | None = None,
 ) -> Path:
     """Write the episode as a ROS1 bag file (``rosbags.rosbag1``, Noetic message definitions).
 
@@ -198,6 +203,8 @@ def write_ros1(
         out: the ``.bag`` file to create.
         overwrite: replace an existing file.
         depth_encoding: ``16UC1`` or ``32FC1``.
+        messages: write these instead of :func:`build_messages` of the episode (tests use it to record
+            deliberately broken recordings through the real writer).
 
     Returns:
         ``out``.
@@ -213,7 +220,8 @@ def write_ros1(
     try:
         with atomic_output(out, overwrite=overwrite) as staged, Writer(staged) as writer:
             connections: dict[str, Any] = {}
-            for msg in build_messages(episode, depth_encoding=depth_encoding):
+            stream = build_messages(episode, depth_encoding=depth_encoding) if messages is None else messages
+            for msg in stream:
                 conn = connections.get(msg.topic)
                 if conn is None:
                     conn = writer.add_connection(
@@ -240,6 +248,7 @@ def write_ros2(
     storage: str = "sqlite3",
     overwrite: bool = False,
     depth_encoding: str = "16UC1",
+    messages: Iterable[RosMessage] | None = None,
 ) -> Path:
     """Write the episode as a ROS2 bag directory (``rosbags.rosbag2``, Humble message definitions, version 9).
 
@@ -249,6 +258,7 @@ def write_ros2(
         storage: ``sqlite3`` or ``mcap``.
         overwrite: replace an existing bag.
         depth_encoding: ``16UC1`` or ``32FC1``.
+        messages: write these instead of :func:`build_messages` of the episode.
 
     Returns:
         ``out``.
@@ -269,7 +279,8 @@ def write_ros2(
             Writer(staged, version=9, storage_plugin=plugins[storage]) as writer,
         ):
             connections: dict[str, Any] = {}
-            for msg in build_messages(episode, depth_encoding=depth_encoding):
+            stream = build_messages(episode, depth_encoding=depth_encoding) if messages is None else messages
+            for msg in stream:
                 conn = connections.get(msg.topic)
                 if conn is None:
                     conn = writer.add_connection(
@@ -298,6 +309,8 @@ def write_mcap(
         out: the ``.mcap`` file to create.
         overwrite: replace an existing file.
         depth_encoding: ``16UC1`` or ``32FC1``.
+        messages: write these instead of :func:`build_messages` of the episode (tests use it to record
+            deliberately broken recordings through the real writer).
 
     Returns:
         ``out``.

@@ -1,0 +1,145 @@
+"""Bad recordings: each gives a clear error (exit 1, file and field named, no traceback) and writes nothing."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dynarend_cli.main import main
+from dynarend_data.synthetic.config import SynthConfig
+from dynarend_data.synthetic.episode import generate_episode
+from dynarend_data.synthetic.writers.rlbench import write_rlbench
+from dynarend_data.synthetic.writers.ros import build_messages, write_ros1, write_ros2
+
+CFG = SynthConfig(seed=2, duration_s=2.0, width=48, height=36, camera_rate_hz=10.0, robot_rate_hz=50.0)
+
+
+def run_ingest_cli(capsys, *args):
+    code = main(["ingest", *map(str, args)])
+    err = capsys.readouterr().err
+    return code, err
+
+
+def assert_clean_failure(code, err, out: Path, *names):
+    assert code == 1, err
+    assert err.startswith("error: ") and "Traceback" not in err
+    for n in names:
+        assert str(n) in err, f"{n!r} not in {err!r}"
+    assert not out.exists()
+    leftovers = [p.name for p in out.parent.iterdir() if p.name.startswith(f".{out.name}")]
+    assert not leftovers, leftovers
+
+
+def messages(**kw):
+    return list(build_messages(generate_episode(CFG), **kw))
+
+
+def replace(msg, **fields):
+    return dataclasses.replace(msg, fields={**msg.fields, **fields})
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "ros2-sqlite", "mcap"])
+def test_truncated_recording(tmp_path, capsys, fmt):
+    from dynarend_data.synthetic.run import synthesize
+
+    rec = synthesize([CFG], tmp_path / "rec", fmt).episodes[0].recording
+    target = rec if rec.is_file() else next(rec.glob("*.db3"))
+    data = target.read_bytes()
+    target.write_bytes(data[: int(len(data) * 0.6)])
+    code, err = run_ingest_cli(capsys, rec, "--out", tmp_path / "ds")
+    assert_clean_failure(code, err, tmp_path / "ds", rec)
+
+
+def test_corrupt_bytes(tmp_path, capsys):
+    bag = write_ros1(generate_episode(CFG), tmp_path / "a.bag")
+    data = bytearray(bag.read_bytes())
+    data[len(data) // 3 : len(data) // 3 + 4096] = os.urandom(4096)
+    bag.write_bytes(bytes(data))
+    code, err = run_ingest_cli(capsys, bag, "--out", tmp_path / "ds")
+    assert_clean_failure(code, err, tmp_path / "ds", bag)
+
+
+def test_empty_bag(tmp_path, capsys):
+    bag = write_ros1(generate_episode(CFG), tmp_path / "empty.bag", messages=[])
+    code, err = run_ingest_cli(capsys, bag, "--out", tmp_path / "ds")
+    assert_clean_failure(code, err, tmp_path / "ds", bag, "no topics")
+
+
+def test_missing_topic(tmp_path, capsys):
+    bag = write_ros1(generate_episode(CFG), tmp_path / "a.bag")
+    tmap = tmp_path / "map.yaml"
+    tmap.write_text("cameras:\n  front:\n    rgb: /front/color/image_raw\n    camera_info: /nope/camera_info\n")
+    code, err = run_ingest_cli(capsys, bag, "--topics", tmap, "--out", tmp_path / "ds")
+    assert_clean_failure(code, err, tmp_path / "ds", bag, "/nope/camera_info", "not in the recording")
+
+
+def test_image_size_not_matching_camera_info(tmp_path, capsys):
+    msgs = [replace(m, width=96, height=72) if m.topic == "/front/color/camera_info" else m for m in messages()]
+    bag = write_ros2(generate_episode(CFG), tmp_path / "bag", messages=msgs)
+    code, err = run_ingest_cli(capsys, bag, "--out", tmp_path / "ds")
+    assert_clean_failure(code, err, tmp_path / "ds", bag, "/front/color/image_raw", "48x36", "96x72")
+
+
+def test_all_nan_depth(tmp_path, capsys):
+    msgs, seen = [], 0
+    for m in messages(depth_encoding="32FC1"):
+        if m.topic == "/front/aligned_depth_to_color/image_raw":
+            seen += 1
+            if seen == 5:
+                m = replace(m, data=np.full(48 * 36, np.nan, "<f4").view(np.uint8))
+        msgs.append(m)
+    bag = write_ros1(generate_episode(CFG), tmp_path / "a.bag", messages=msgs)
+    code, err = run_ingest_cli(capsys, bag, "--out", tmp_path / "ds")
+    assert_clean_failure(code, err, tmp_path / "ds", bag, "/front/aligned_depth_to_color/image_raw", "message 4")
+
+
+def test_non_monotonic_stamps(tmp_path, capsys):
+    msgs = messages()
+    rgb = [i for i, m in enumerate(msgs) if m.topic == "/front/color/image_raw"]
+    a, b = rgb[3], rgb[4]
+    sa, sb = msgs[a].fields["header"]["stamp"], msgs[b].fields["header"]["stamp"]
+    msgs[a] = replace(msgs[a], header={**msgs[a].fields["header"], "stamp": sb})
+    msgs[b] = replace(msgs[b], header={**msgs[b].fields["header"], "stamp": sa})
+    bag = write_ros1(generate_episode(CFG), tmp_path / "a.bag", messages=msgs)
+    code, err = run_ingest_cli(capsys, bag, "--out", tmp_path / "ds")
+    assert_clean_failure(code, err, tmp_path / "ds", bag, "/front/color/image_raw", "must increase", "message 4")
+
+
+def test_calibration_file_whose_rotation_is_not_a_rotation(tmp_path, capsys):
+    bag = write_ros1(generate_episode(CFG), tmp_path / "a.bag")
+    calib = tmp_path / "front.yaml"
+    calib.write_text("T_panda_link0_ext_front:\n  - [1, 0, 0, 0.5]\n  - [0, -1, 0, 0]\n  - [0, 0, 1, 1]\n"
+                     "  - [0, 0, 0, 1]\n")
+    code, err = run_ingest_cli(capsys, bag, "--calib", calib, "--out", tmp_path / "ds")
+    assert_clean_failure(code, err, tmp_path / "ds", calib, "rotation")
+
+
+class _Evil:
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.path}",))
+
+
+def test_malicious_pickle_in_rlbench_folder(tmp_path, capsys):
+    ep_dir = write_rlbench(generate_episode(CFG.model_copy(update={"camera_rate_hz": 20.0})), tmp_path / "rlb")
+    sentinel = tmp_path / "pwned"
+    (ep_dir / "low_dim_obs.pkl").write_bytes(pickle.dumps(_Evil(sentinel)))
+    code, err = run_ingest_cli(capsys, ep_dir, "--out", tmp_path / "ds")
+    assert_clean_failure(code, err, tmp_path / "ds", "low_dim_obs.pkl", "system")
+    assert not sentinel.exists()
+
+
+def test_not_a_recording(tmp_path, capsys):
+    f = tmp_path / "notes.txt"
+    f.write_text("hello")
+    code, err = run_ingest_cli(capsys, f, "--out", tmp_path / "ds")
+    assert_clean_failure(code, err, tmp_path / "ds", f, "not a recognised recording")
+    code, err = run_ingest_cli(capsys, tmp_path / "absent", "--out", tmp_path / "ds")
+    assert_clean_failure(code, err, tmp_path / "ds", "no such file")
