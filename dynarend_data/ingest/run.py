@@ -130,7 +130,7 @@ def episode_id_of(rec: Recording) -> str:
         raw = f"{task}_{var.replace('variation', 'var')}_{ep.replace('episode', 'ep')}"
     else:
         raw = rec.path.stem if rec.path.is_file() else rec.path.name
-    return re.sub(r"[^A-Za-z0-9_.\-]", "_", raw) or "episode"
+    return re.sub(r"[^A-Za-z0-9_.\-]", "_", raw).lstrip(".") or "episode"
 
 
 def run_ingest(
@@ -159,16 +159,16 @@ def run_ingest(
             ids.add(eid)
             sha = sha256_of(rec.path)
             src = _open(rec, eid, cfg, calibration, report)
-            for w in src.warnings:
-                report.warnings.append(f"{eid}: {w}")
-                if log:
-                    log(f"warning: {eid}: {w}")
             try:
                 manifest = write_episode(src, episodes_dir, depth_scale=cfg.depth_scale, source_sha256=sha)
             except DynarendError as err:
                 if isinstance(err, IngestError) and str(rec.path) in str(err):
                     raise
                 raise IngestError(f"{rec.path}: {err}") from err
+            for w in src.warnings:  # after writing: the store adds its own (e.g. depth beyond uint16)
+                report.warnings.append(f"{eid}: {w}")
+                if log:
+                    log(f"warning: {eid}: {w}")
             cameras += [c for c in manifest.cameras if c not in cameras]
             report.episodes.append(
                 DatasetEpisode(id=eid, source=str(rec.path), source_sha256=sha, frame_count=manifest.frame_count)
