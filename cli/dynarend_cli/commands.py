@@ -108,6 +108,15 @@ def run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _floats(text: str, flag: str) -> tuple[float, ...]:
+    from dynarend_data.errors import ConfigError
+
+    try:
+        return tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise ConfigError(f"{flag}: expected comma-separated numbers, found {text!r}") from None
+
+
 def add_ingest(p: argparse.ArgumentParser) -> None:
     """Arguments of ``dynarend ingest``."""
     p.add_argument("sources", nargs="+", type=Path, metavar="SOURCE",
@@ -125,6 +134,7 @@ def add_ingest(p: argparse.ArgumentParser) -> None:
     p.add_argument("--instruction", help="language instruction (overrides the recording's)")
     p.add_argument("--undistort", action="store_true", help="undistort images; stored intrinsics have no distortion")
     p.add_argument("--cameras", help="RLBench: comma-separated cameras to keep (default all)")
+    p.add_argument("--markers", help="manual keyframe markers: comma-separated seconds after the first frame")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
 
 
@@ -153,6 +163,7 @@ def run_ingest(args: argparse.Namespace) -> int:
             topic_map=tmap, rate_hz=args.rate, tolerance_ms=args.tolerance_ms, clock_offsets=args.clock_offsets,
             calibration_files=tuple(str(p) for p in args.calib), instruction=args.instruction,
             undistort=args.undistort, cameras=tuple(args.cameras.split(",")) if args.cameras else None,
+            markers_s=_floats(args.markers, "--markers") if args.markers else (),
             overwrite=args.overwrite,
         )
     except ValueError as err:

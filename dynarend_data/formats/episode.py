@@ -73,4 +73,7 @@ class EpisodeManifest(Manifest):
     cameras: dict[str, EpisodeCamera]
     robot: EpisodeRobot
     sync: dict[str, StreamSync] = Field(default_factory=dict)
+    keyframe_markers_ns: list[int] = Field(
+        default_factory=list, description="manual 'keyframe now' markers (episode clock, ns), from a topic or --markers"
+    )
     store: str = Field("episode.zarr", description="Zarr v3 store beside this file")

@@ -102,6 +102,7 @@ class _Index:
     bool_t: list[int] = field(default_factory=list)
     bools: list[bool] = field(default_factory=list)
     instruction: str | None = None
+    markers: list[int] = field(default_factory=list)
     tf: Any = None
 
 
@@ -154,6 +155,9 @@ def _index(path: Path, tmap: TopicMap, image_topics: set[str]) -> _Index:
             elif topic == r.gripper_bool_topic:
                 idx.bool_t.append(int(log_ns))
                 idx.bools.append(bool(msg.data))
+            elif topic == tmap.keyframe_marker_topic:
+                header = getattr(msg, "header", None)
+                idx.markers.append(_stamp(header) if header is not None else int(log_ns))
             elif topic == tmap.instruction_topic:
                 if idx.instruction is None:
                     idx.instruction = str(msg.data)
@@ -201,6 +205,7 @@ class RosbagOptions:
     undistort: bool = False
     instruction: str | None = None
     clock_offsets: str | None = None
+    markers_s: tuple[float, ...] = ()  # manual keyframe markers, seconds after the first frame
     calibration: tuple[Any, ...] = ()  # CalibrationFile objects from --calib
 
 
@@ -437,6 +442,7 @@ def _plan(path: Path, tmap: TopicMap, idx: _Index, opts: RosbagOptions) -> Sourc
         ee_frame=tmap.robot.ee_frame or "",
         sync=sync,
         warnings=warnings,
+        keyframe_markers_ns=sorted(idx.markers) + [int(times[0] + m * NS) for m in opts.markers_s],
     )
 
 

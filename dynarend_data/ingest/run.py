@@ -39,6 +39,7 @@ class IngestConfig(Frozen):
     calibration_files: tuple[str, ...] = ()
     instruction: str | None = None
     undistort: bool = False
+    markers_s: tuple[float, ...] = Field((), description="manual keyframe markers, seconds after the first frame")
     cameras: tuple[str, ...] | None = Field(None, description="RLBench: cameras to keep (default all present)")
     depth_scale: float = Field(0.001, gt=0, description="metres per uint16 depth unit on disk")
     overwrite: bool = False
@@ -200,11 +201,13 @@ def _open(rec: Recording, eid: str, cfg: IngestConfig, calibration: tuple[object
         src = open_rlbench_episode(rec.path, episode_id=eid, cameras=cfg.cameras, rate_hz=cfg.rate_hz or 20.0)
         if cfg.instruction:
             src.instruction = cfg.instruction
+        if cfg.markers_s:
+            src.keyframe_markers_ns = [round(m * 1e9) for m in cfg.markers_s]  # RLBench frames start at t = 0
         return src
     from dynarend_data.ingest.rosbag import RosbagOptions, open_rosbag_episode
 
     opts = RosbagOptions(rate_hz=cfg.rate_hz, tolerance_ms=cfg.tolerance_ms, undistort=cfg.undistort,
-                         instruction=cfg.instruction, clock_offsets=cfg.clock_offsets,
+                         instruction=cfg.instruction, clock_offsets=cfg.clock_offsets, markers_s=cfg.markers_s,
                          calibration=calibration)
     src, tmap = open_rosbag_episode(rec.path, episode_id=eid, kind=rec.kind, topic_map=cfg.topic_map, options=opts)
     src.episode_id = eid

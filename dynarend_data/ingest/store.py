@@ -299,6 +299,7 @@ def _manifest(src: SourceEpisode, depth_scale: float, source_sha256: str) -> Epi
             source=EpisodeSource(path=str(src.source_path), sha256=source_sha256, kind=src.source_kind),
             frame_rate_hz=src.frame_rate_hz,
             frame_count=src.frame_count,
+            keyframe_markers_ns=list(src.keyframe_markers_ns),
             cameras=cameras,
             robot=EpisodeRobot(joint_names=list(src.joint_names), base_frame=src.base_frame, ee_frame=src.ee_frame),
             sync={

@@ -84,6 +84,9 @@ class TopicMap(Manifest):
         "report", description="'correct' subtracts a detected constant clock offset before matching"
     )
     instruction_topic: str | None = None
+    keyframe_marker_topic: str | None = Field(
+        None, description="any message on this topic marks a keyframe at its header stamp (or log time)"
+    )
     instruction: str | None = Field(None, description="instruction text (overrides the topic)")
 
     @model_validator(mode="after")
@@ -124,8 +127,7 @@ class TopicMap(Manifest):
             out |= {t for t in (cam.rgb, cam.camera_info, cam.depth, cam.depth_camera_info, cam.depth_to_color) if t}
         r = self.robot
         out |= {t for t in (r.joint_states, r.ee_pose_topic, r.gripper_bool_topic) if t}
-        if self.instruction_topic:
-            out.add(self.instruction_topic)
+        out |= {t for t in (self.instruction_topic, self.keyframe_marker_topic) if t}
         return out
 
 

@@ -98,6 +98,7 @@ class SourceEpisode:
         ee_frame: name of the end-effector frame.
         sync: stream name -> synchronisation report.
         warnings: things a person should know (e.g. a clock offset larger than the matching tolerance).
+        keyframe_markers_ns: manual keyframe markers (times on the frames' clock), for the keyframe stage.
     """
 
     episode_id: str
@@ -113,3 +114,4 @@ class SourceEpisode:
     ee_frame: str = "ee"
     sync: dict[str, StreamReport] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    keyframe_markers_ns: list[int] = field(default_factory=list)

@@ -17,6 +17,9 @@ from dynarend_data.synthetic.scene import Scene
 
 FINGER_OPEN = 0.04
 FINGER_TRAVEL_S = 0.25
+# Speed ramps at the start and end of a move. Short, so that the joint speed is under PerAct's 0.1 rad/s for less
+# than one 30 Hz frame before the robot comes to rest (true stop events are then detectable within a frame).
+RAMP_S = 0.08
 JOINT_NAMES = tuple(f"panda_joint{i}" for i in range(1, 8))
 Q_HOME = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 # d(joint)/d(x, y, z, yaw): rad per metre (and rad per rad for yaw). Fixed, not seeded.
@@ -50,7 +53,7 @@ class Segment:
 def _profile(t: float, T: float) -> tuple[float, float]:
     """Progress s in [0, 1] and ds/dt of a cosine-ramped trapezoidal profile of duration ``T`` at time ``t``."""
     t = min(max(t, 0.0), T)
-    r = min(0.25 * T, 0.3)
+    r = min(0.25 * T, RAMP_S)
     V = 1.0 / (T - r)
 
     def ramp(x: float) -> float:

@@ -92,3 +92,12 @@ def test_memory_does_not_grow_with_recording_length(tmp_path):
         rss[seconds] = json.loads(out.stdout.strip().splitlines()[-1]) / 1024  # MiB
     # 40 s holds 10x the frames (1202 camera frames, ~115 MB of pixels): peak memory must not follow
     assert rss[40.0] - rss[4.0] < 40, rss
+
+
+def test_keyframe_markers_from_cli(tmp_path):
+    cfg = SynthConfig(seed=6, **SMALL)
+    rec = synthesize([cfg], tmp_path / "rec", "mcap").episodes[0].recording
+    report = run_ingest(IngestConfig(markers_s=(0.5, 1.25)), [rec], tmp_path / "ds")
+    reader = EpisodeReader(tmp_path / "ds" / "episodes" / report.episodes[0].id)
+    t0 = int(reader.state()["t_ns"][0])
+    assert [m - t0 for m in reader.manifest.keyframe_markers_ns] == [500_000_000, 1_250_000_000]
