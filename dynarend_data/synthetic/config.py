@@ -22,6 +22,9 @@ class RealismConfig(BaseModel):
         clock_offset_ms: offset of each camera's clock relative to the robot's, in camera order; cameras past the
             list's end have offset 0. A stream recorded with an offset is stamped ``t_true + offset``.
         drop_rate: probability that a camera frame is dropped (never the first or last frame).
+        joint_noise_std: standard deviation of the noise on recorded joint velocities (rad/s); positions get
+            this times 1e-2 s. Applies to the recorded joint states (``SyntheticEpisode.robot``), not to the
+            ground truth (``robot_state_at``).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -33,6 +36,7 @@ class RealismConfig(BaseModel):
     jitter_ms: float = Field(0.0, ge=0.0, le=20.0)
     clock_offset_ms: tuple[float, ...] = ()
     drop_rate: float = Field(0.0, ge=0.0, le=0.5)
+    joint_noise_std: float = Field(0.0, ge=0.0, le=0.5)
 
     @classmethod
     def realistic(cls) -> RealismConfig:
@@ -45,6 +49,7 @@ class RealismConfig(BaseModel):
             jitter_ms=2.0,
             clock_offset_ms=(0.0, 30.0),
             drop_rate=0.03,
+            joint_noise_std=0.01,
         )
 
 

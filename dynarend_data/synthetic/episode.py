@@ -122,15 +122,22 @@ class SyntheticEpisode:
 
     @cached_property
     def robot(self) -> RobotTrajectory:
-        """Robot state on the robot clock at ``robot_rate_hz``, from t = 0 to the episode's end."""
+        """Recorded robot state (with ``joint_noise_std`` noise) on the robot clock at ``robot_rate_hz``."""
         n = int(np.floor(self.config.duration_s * self.config.robot_rate_hz + 1e-9)) + 1
         t_ns = np.round(np.arange(n) * (NS / self.config.robot_rate_hz)).astype(np.int64)
         states = [self.robot_state_at(int(t)) for t in t_ns]
+        joint_pos = np.stack([s["joint_pos"] for s in states])
+        joint_vel = np.stack([s["joint_vel"] for s in states])
+        sigma = self.config.realism.joint_noise_std
+        if sigma > 0:  # sensor noise on the recorded joint states (the ground truth stays exact)
+            rng = np.random.default_rng([self.config.seed, 303])
+            joint_vel = joint_vel + rng.normal(0.0, sigma, joint_vel.shape)
+            joint_pos = joint_pos + rng.normal(0.0, sigma * 1e-2, joint_pos.shape)
         return RobotTrajectory(
             t_ns=t_ns,
             joint_names=JOINT_NAMES,
-            joint_pos=np.stack([s["joint_pos"] for s in states]),
-            joint_vel=np.stack([s["joint_vel"] for s in states]),
+            joint_pos=joint_pos,
+            joint_vel=joint_vel,
             finger_pos=np.stack([s["finger_pos"] for s in states]),
             ee_pose=np.stack([s["ee_pose"] for s in states]),
             ee_vel=np.stack([s["ee_vel"] for s in states]),
