@@ -39,12 +39,22 @@ def run_demo(out: Path, *, overwrite: bool = False, log: Callable[[str], None] =
     report = DemoReport(out=out)
     cfg = SynthConfig(seed=0, duration_s=10.0, width=320, height=240, num_cameras=2, wrist_camera=True)
 
-    log("[1/2] synth: a 10 s pick-and-place, 2 fixed cameras + 1 wrist camera, 320x240 @ 30 Hz, as a ROS2 mcap bag")
+    steps = 3
+    log(f"[1/{steps}] synth: a 10 s pick-and-place, 2 fixed cameras + 1 wrist camera, 320x240 @ 30 Hz, "
+        f"as a ROS2 mcap bag")
     synth = synthesize([cfg], out / "recordings", "ros2-mcap")
     item = synth.episodes[0]
     report.outputs += [("ROS2 bag (mcap storage)", item.recording), ("ground truth", item.ground_truth)]
 
-    log("[2/2] preview: every camera at each true keyframe (RGB and depth)")
+    log(f"[2/{steps}] ingest: sync, decode, calibrate from camera_info + /tf_static -> Zarr episode")
+    from dynarend_data.ingest.run import IngestConfig, run_ingest
+
+    ingest = run_ingest(IngestConfig(), [item.recording], out / "dataset", log=log)
+    for ep in ingest.episodes:
+        log(f"      {ep.id}: {ep.frame_count} frames, topic map proposed from the recording")
+    report.outputs.append(("dataset (episodes, Zarr)", out / "dataset"))
+
+    log(f"[3/{steps}] preview: every camera at each true keyframe (RGB and depth)")
     episode = generate_episode(cfg)
     rows = []
     for ev in episode.meta.keyframe_events:
