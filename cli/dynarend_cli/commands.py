@@ -169,6 +169,13 @@ def run_ingest(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise ConfigError(f"ingest options: {err}") from err
     report = ingest(cfg, args.sources, args.out, log=lambda m: print(m, file=sys.stderr))
+    if tmap is None:  # say which topics were read, once per distinct proposed map
+        shown: set[str] = set()
+        for eid, used in report.topic_maps.items():
+            text = used.to_yaml()
+            if text not in shown:
+                shown.add(text)
+                print(f"# topic map proposed for {eid} (save it, edit it, pass it with --topics):\n{text}")
     for ep in report.episodes:
         print(f"{ep.id}: {ep.frame_count} frames from {ep.source}")
     if report.warnings:

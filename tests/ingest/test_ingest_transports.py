@@ -130,3 +130,36 @@ def _within_resampling_bound(ep, K_color, front, reader):
         ok += int((np.abs(got - truth) <= grad + 0.002)[both].sum())
         n += int(both.sum())
     return ok / n
+
+
+def test_pose_topic_and_bool_gripper_topic(tmp_path):
+    from dynarend_data.ingest.topics import CameraTopics, RobotTopics, TopicMap
+
+    ep = generate_episode(CFG)
+    msgs = [m for m in build_messages(ep) if m.topic != "/tf"]  # no end-effector tf: the pose comes from a topic
+    r = ep.robot
+    extra = []
+    for k, t in enumerate(r.t_ns.tolist()):
+        p = r.ee_pose[k]
+        pose = {"header": {"stamp": t, "frame_id": "panda_link0"},
+                "pose": {"position": dict(zip("xyz", map(float, p[:3]))),
+                         "orientation": dict(zip("xyzw", map(float, p[3:])))}}
+        extra.append(RosMessage("/ee_pose", t + 1_000_000, "geometry_msgs/msg/PoseStamped", pose))
+        extra.append(RosMessage("/gripper_open", t + 1_000_000, "std_msgs/msg/Bool", {"data": bool(r.gripper_open[k])}))
+    msgs = sorted(msgs + extra, key=lambda m: m.log_ns)
+    bag = write_ros1(ep, tmp_path / "pose.bag", messages=msgs)
+    tmap = TopicMap(
+        cameras={"front": CameraTopics(rgb="/front/color/image_raw", camera_info="/front/color/camera_info")},
+        robot=RobotTopics(joint_states="/joint_states", ee_pose_topic="/ee_pose", gripper_bool_topic="/gripper_open"),
+    )
+    report = run_ingest(IngestConfig(topic_map=tmap), [bag], tmp_path / "ds")
+    reader = EpisodeReader(tmp_path / "ds" / "episodes" / report.episodes[0].id)
+    st = reader.state()
+    for i in range(reader.frame_count):
+        t = int(st["t_ns"][i])
+        truth = ep.robot_state_at(t)
+        assert np.allclose(st["ee_pose"][i][:3], truth["ee_pose"][:3], atol=1e-9)
+        q, qt = st["ee_pose"][i][3:], truth["ee_pose"][3:]
+        assert min(np.abs(q - qt).max(), np.abs(q + qt).max()) < 1e-9
+        assert bool(st["gripper_open"][i]) == bool(truth["gripper_open"])
+    assert reader.manifest.cameras["front"].depth_key is None  # a camera without depth is fine
