@@ -39,7 +39,7 @@ def run_demo(out: Path, *, overwrite: bool = False, log: Callable[[str], None] =
     report = DemoReport(out=out)
     cfg = SynthConfig(seed=0, duration_s=10.0, width=320, height=240, num_cameras=2, wrist_camera=True)
 
-    steps = 3
+    steps = 4
     log(f"[1/{steps}] synth: a 10 s pick-and-place, 2 fixed cameras + 1 wrist camera, 320x240 @ 30 Hz, "
         f"as a ROS2 mcap bag")
     synth = synthesize([cfg], out / "recordings", "ros2-mcap")
@@ -54,7 +54,16 @@ def run_demo(out: Path, *, overwrite: bool = False, log: Callable[[str], None] =
         log(f"      {ep.id}: {ep.frame_count} frames, topic map proposed from the recording")
     report.outputs.append(("dataset (episodes, Zarr)", out / "dataset"))
 
-    log(f"[3/{steps}] preview: every camera at each true keyframe (RGB and depth)")
+    log(f"[3/{steps}] keyframe: dwell-aware PerAct rule, next-keyframe targets, timeline PNG")
+    from dynarend_data.keyframes.heuristics import KeyframeConfig
+    from dynarend_data.keyframes.stage import run_keyframes
+
+    kf = run_keyframes(KeyframeConfig(), out / "dataset", plots=out / "timelines")
+    for line in kf.summary_lines():
+        log(f"      {line}")
+    report.outputs.append(("keyframe timelines (PNG)", out / "timelines"))
+
+    log(f"[4/{steps}] preview: every camera at each true keyframe (RGB and depth)")
     episode = generate_episode(cfg)
     rows = []
     for ev in episode.meta.keyframe_events:

@@ -10,7 +10,7 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
-from dynarend_cli import commands
+from dynarend_cli import cmd_keyframe, commands
 
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
     "demo": ("synthetic recording -> every stage that exists, and a report of what was made", commands.add_demo,
@@ -19,6 +19,8 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callab
               commands.run_synth),
     "ingest": ("recordings (ROS1/ROS2 bags, MCAP, RLBench) -> synchronised, calibrated episodes", commands.add_ingest,
                commands.run_ingest),
+    "keyframe": ("find keyframes (PerAct-style) and next-keyframe targets of every episode", cmd_keyframe.add_keyframe,
+                 cmd_keyframe.run_keyframe),
 }
 
 

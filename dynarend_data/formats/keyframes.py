@@ -20,7 +20,9 @@ class KeyframesManifest(Manifest):
     parameters: dict[str, Any] = Field(default_factory=dict)
     frame_count: int = Field(ge=1)
     keyframes: list[int]
-    next_keyframe: list[int] = Field(description="for frame t, the first keyframe index >= t (the last one: itself)")
+    next_keyframe: list[int] = Field(
+        description="for frame t, the first keyframe index > t (PerAct/RVT replay); the last keyframe targets itself"
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> KeyframesManifest:
