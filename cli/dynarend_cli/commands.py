@@ -182,3 +182,44 @@ def run_ingest(args: argparse.Namespace) -> int:
         print(f"{len(report.warnings)} warning(s), see above")
     print(f"dataset: {report.out}")
     return 0
+
+
+def add_augment(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``dynarend augment``."""
+    p.add_argument("dataset", type=Path, metavar="DATASET", help="dataset with keyframes (dynarend keyframe)")
+    p.add_argument("--trajectories", type=_positive_int, default=4, help="trajectories per keyframe (default 4)")
+    p.add_argument("--frames", type=int, default=25, help="poses per trajectory (default 25)")
+    p.add_argument("--max-angle", type=float, default=30.0, help="largest azimuth/elevation offset, degrees (30)")
+    p.add_argument("--generator", default="none", help="novel-view generator (default none: warped views as is)")
+    p.add_argument("--resolution", type=int, default=256, help="rendered views are N x N (default 256)")
+    p.add_argument("--base-camera", default="random", help="camera each trajectory starts at (default random)")
+    p.add_argument("--center", choices=("cloud", "workspace"), default="cloud", help="orbit centre (default cloud)")
+    p.add_argument("--voxel-size", type=float, default=0.005, help="voxel size of the fused cloud in m (0 = off)")
+    p.add_argument("--layout", choices=("default", "see3d"), default="default",
+                   help="see3d: also write See3D's input layout (ref + warp_NN.png + mask_NN.png)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--on-error", choices=("raise", "skip"), default="raise",
+                   help="skip: record a keyframe that fails (e.g. empty cloud) and go on")
+    p.add_argument("--device", default="cpu", help="torch device of the renderer (cpu, cuda)")
+    p.add_argument("--overwrite", action="store_true", help="redo every trajectory (default: resume)")
+
+
+def run_augment(args: argparse.Namespace) -> int:
+    """``dynarend augment``: fused clouds and warped perturbed-pose views per keyframe."""
+    from dynarend_data.augment.stage import AugmentConfig
+    from dynarend_data.augment.stage import run_augment as augment
+    from dynarend_data.errors import ConfigError
+
+    try:
+        cfg = AugmentConfig(
+            trajectories=args.trajectories, frames=args.frames, max_angle_deg=args.max_angle,
+            generator=args.generator, resolution=args.resolution, base_camera=args.base_camera, center=args.center,
+            voxel_size=args.voxel_size or None, layout=args.layout, seed=args.seed, on_error=args.on_error,
+            device=args.device,
+        )
+    except ValueError as err:
+        raise ConfigError(f"augment options: {err}") from err
+    report = augment(cfg, args.dataset, overwrite=args.overwrite, log=lambda m: print(m, file=sys.stderr))
+    print(report.summary())
+    print(f"outputs: {args.dataset / 'augment'}")
+    return 1 if report.failures else 0

@@ -21,6 +21,8 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callab
                commands.run_ingest),
     "keyframe": ("find keyframes (PerAct-style) and next-keyframe targets of every episode", cmd_keyframe.add_keyframe,
                  cmd_keyframe.run_keyframe),
+    "augment": ("fused point clouds and warped perturbed-pose views with masks, per keyframe", commands.add_augment,
+                commands.run_augment),
 }
 
 

@@ -36,6 +36,7 @@ class AugmentTrajectory(Manifest):
     calibration: CameraCalibration
     poses: list[Transform] = Field(description="F poses T_base_cam, the first the base camera's")
     outputs: list[GeneratedOutput] = Field(default_factory=list)
+    config_hash: str = Field("", description="hash of the warp config; a rerun skips a trajectory whose hash matches")
 
     @model_validator(mode="after")
     def _non_empty(self) -> AugmentTrajectory:
