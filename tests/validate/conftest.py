@@ -1,0 +1,73 @@
+"""Fixtures of the validate tests: one small sound dataset (with keyframes) and records built from it, once."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dynarend_data.formats.keyframes import KeyframesManifest
+from dynarend_data.ingest.run import IngestConfig, run_ingest
+from dynarend_data.ingest.store import EpisodeReader
+from dynarend_data.synthetic.config import SynthConfig
+from dynarend_data.synthetic.episode import generate_episode
+from dynarend_data.synthetic.run import synthesize
+
+# 64x48, 2 fixed cameras (front, left_shoulder) + wrist, 2 s at 10 Hz: 21 frames
+SMALL = dict(seed=5, duration_s=2.0, width=64, height=48, camera_rate_hz=10.0, robot_rate_hz=50.0, wrist_camera=True)
+RECORDS = dict(resolution=32, max_points=2000, generated_views=0, shard_size=300_000)
+
+
+def _write_keyframes(cfg: SynthConfig, dataset: Path) -> None:
+    """keyframes.json from the keyframe stage when present, else from the generator's true events."""
+    try:
+        from dynarend_data.keyframes.heuristics import KeyframeConfig
+        from dynarend_data.keyframes.stage import run_keyframes
+    except ImportError:
+        ep_dir = next((dataset / "episodes").iterdir())
+        t_ns = EpisodeReader(ep_dir).state()["t_ns"]
+        events = [e.t_ns for e in generate_episode(cfg).meta.keyframe_events]
+        kfs = sorted({int(np.argmin(np.abs(t_ns - t))) for t in events} | {len(t_ns) - 1})
+        nxt = [next(k for k in kfs if k >= t) for t in range(len(t_ns))]
+        KeyframesManifest(method="ground_truth", frame_count=len(t_ns), keyframes=kfs, next_keyframe=nxt).save(
+            ep_dir / KeyframesManifest.FILENAME
+        )
+        return
+    run_keyframes(KeyframeConfig(), dataset)
+
+
+@pytest.fixture(scope="session")
+def sound_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The sound dataset (read-only: tests copy it before changing it)."""
+    tmp = tmp_path_factory.mktemp("validate_ds")
+    cfg = SynthConfig(**SMALL)
+    rec = synthesize([cfg], tmp / "rec", "mcap").episodes[0]
+    run_ingest(IngestConfig(), [rec.recording], tmp / "ds")
+    _write_keyframes(cfg, tmp / "ds")
+    shutil.rmtree(tmp / "rec")
+    return tmp / "ds"
+
+
+@pytest.fixture(scope="session")
+def sound_records(sound_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Records built from :func:`sound_dataset` (read-only), several shards."""
+    from dynarend_data.records.config import RecordsConfig
+    from dynarend_data.records.writer import build_records
+
+    out = tmp_path_factory.mktemp("validate_rec") / "rec"
+    build_records(RecordsConfig(**RECORDS), sound_dataset, out)
+    return out
+
+
+@pytest.fixture
+def dataset(sound_dataset: Path, tmp_path: Path) -> Path:
+    """A private copy of the sound dataset to break."""
+    return Path(shutil.copytree(sound_dataset, tmp_path / "ds"))
+
+
+@pytest.fixture
+def records(sound_records: Path, tmp_path: Path) -> Path:
+    """A private copy of the sound records to break."""
+    return Path(shutil.copytree(sound_records, tmp_path / "rec"))
