@@ -10,7 +10,7 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
-from dynarend_cli import cmd_keyframe, cmd_validate, commands
+from dynarend_cli import cmd_keyframe, cmd_records, cmd_validate, commands
 
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
     "demo": ("synthetic recording -> every stage that exists, and a report of what was made", commands.add_demo,
@@ -23,6 +23,8 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callab
                  cmd_keyframe.run_keyframe),
     "augment": ("fused point clouds and warped perturbed-pose views with masks, per keyframe", commands.add_augment,
                 commands.run_augment),
+    "records": ("sharded WebDataset training records (inputs, target views, next-keyframe actions) + index",
+                cmd_records.add_records, cmd_records.run_records),
     "validate": ("check a dataset or a records folder: schemas, files, checksums, geometry and time sanity",
                  cmd_validate.add_validate, cmd_validate.run_validate),
 }

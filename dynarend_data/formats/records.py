@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from pydantic import Field
 
 from dynarend_data.formats.base import Frozen, Manifest
@@ -29,3 +31,5 @@ class RecordsIndex(Manifest):
     shards: list[ShardEntry]
     total_samples: int = Field(ge=0)
     bytes_per_sample: float = Field(ge=0)
+    config: dict[str, Any] = Field(default_factory=dict, description="the records config (RecordsConfig) used")
+    sample_layout: str = Field("dynarend.records_sample", description="name of the sample layout (schemas/)")

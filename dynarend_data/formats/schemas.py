@@ -38,10 +38,14 @@ def schema_of(model: type[Manifest]) -> dict[str, Any]:
 
 def render_all() -> dict[str, str]:
     """File name -> schema text for every manifest."""
-    return {
+    from dynarend_data.records.layout import sample_schema
+
+    out = {
         f"{stem}.schema.json": json.dumps(schema_of(model), indent=2, sort_keys=True) + "\n"
         for stem, model in all_manifests().items()
     }
+    out["records_sample.schema.json"] = json.dumps(sample_schema(), indent=2, sort_keys=True) + "\n"
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

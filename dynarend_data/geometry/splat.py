@@ -2,32 +2,44 @@
 
 Conventions (as everywhere in the package): poses are ``T_base_cam`` (camera -> base), cameras are OpenCV
 (x right, y down, z forward), pixel centres are at integer coordinates (pixel ``(u, v)`` covers
-``[u - 0.5, u + 0.5] x [v - 0.5, v + 0.5]``), depth is z-depth in metres with 0 = nothing rendered. Projection is
-pinhole: intrinsics must have no distortion (render into ``intrinsics.without_distortion()`` or a resized/cropped
-pinhole camera; the warped views are undistorted images).
+``[u - 0.5, u + 0.5) x [v - 0.5, v + 0.5)``), depth is z-depth in metres with 0 = nothing rendered. Projection is
+pinhole: the intrinsics must have no distortion (render into ``intrinsics.without_distortion()`` or a resized /
+cropped pinhole camera; warped views are undistorted images).
 
-The renderer works in two passes, both batched over the F poses and written in torch, so the same code runs on CPU
-and CUDA:
+Everything is batched over the F poses and written in torch, so the same code runs on CPU and on CUDA.
 
-1. **Z-buffer.** Every point is projected into every pose; its depth (float32 bits, monotonic as an integer for
-   positive floats) and its index are packed into one int64 key, ``depth_bits << 32 | index``, and
-   ``scatter_reduce(amin)`` keeps the nearest point of each pixel (the 64-bit atomicMin trick of RVT-2). With
-   ``splat_radius=0`` this is the whole render: each point lands on exactly one pixel, the one containing its
-   projection (the same rule as open3d's ``project_to_rgbd_image``).
-2. **Footprint splatting** (``splat_radius > 0`` or ``"auto"``). Each pixel's nearest point is a disc of world
-   radius ``s`` facing the camera, so it covers the pixel centres within ``s * f / z`` pixels of its exact
-   (sub-pixel) projection. For every pixel, among the discs that cover it: the front surface depth ``z_front`` is
-   the nearest disc's depth (a z-buffer over the footprints, so background points never show through the gaps of
-   a nearer surface), and the pixel takes the colour and depth of the covering disc *closest to the pixel centre*
-   among those within ``depth_tolerance`` of ``z_front`` (the same surface). That is nearest-point rendering with
-   holes closed, without smearing a point's colour over its neighbours' pixels. Pass 2 works on the image grid
-   (the per-pixel nearest points of pass 1), so its cost does not grow with the number of points.
+**Pass 1, z-buffer.** Every point is projected into every pose and lands in the pixel containing its projection.
+With ``splat_radius=0`` each pixel keeps its nearest point: its depth (float32 bits, which order like integers for
+positive floats) and its index are packed into one int64 key ``depth_bits << 32 | index`` and
+``scatter_reduce(amin)`` keeps the smallest (the 64-bit atomicMin of RVT-2). That is the whole render, and the
+same rule as open3d's ``PointCloud.project_to_rgbd_image``. When splatting, each pixel instead keeps, among its
+points on the front surface (within the same-surface depth tolerance of its nearest point), the one projecting
+closest to the pixel centre (a second packed-key ``amin`` on the squared distance): the best colour sample.
 
-``splat_radius="auto"`` gives each point a world radius of ``0.75 x`` the mean distance to its 4 nearest
-neighbours in the cloud (:func:`point_radii`): on a regular grid of spacing ``h`` that is ``0.75 h``, just over the
-``h / sqrt(2)`` that closes every gap, and it adapts to clouds whose density varies (a close wrist camera beside
-far fixed ones, voxel-downsampled regions). The mask marks pixels covered by some point (pass 1 hit or a covering
-disc); background that no point covers stays 0.
+**Pass 2, footprint splatting** (``splat_radius > 0`` or ``"auto"``). Each pixel's point is a disc of world radius
+``r`` facing the camera; it covers the pixel centres within ``r * f / z`` pixels of its exact projection, so a cloud
+seen closer than it was captured has no holes. Per pixel, over the discs covering it:
+
+* the front surface depth ``z_front`` is the nearest covering disc's (a z-buffer over the footprints: background
+  points never show through the gaps of a nearer surface);
+* closing, not dilation: a pixel whose own point is not on that front surface takes it only if every neighbour
+  within the front disc's reach is also covered by it (or by something nearer). Holes inside a surface are
+  filled; a silhouette does not grow by the splat radius over what lies behind it;
+* the pixel shows the covering disc of the chosen surface closest to its centre (nearest-point rendering, with no
+  colour smeared from a far disc when a closer sample exists).
+
+Pass 2 works on the image grid (the pixels' pass-1 points and their 8-neighbourhoods up to the largest reach), so
+its cost does not grow with the number of points. Finally, with splatting, a rendered pixel with an unrendered
+4-neighbour is dropped (``trim_boundary``): where a surface ends against empty background its outline is only known
+to about half a point spacing, and a wrong pixel there costs far more than a missing one.
+
+``splat_radius="auto"`` gives each point a radius from the cloud's local spacing (:func:`point_radii`):
+``AUTO_RADIUS_SCALE`` times the distance to its ``AUTO_RADIUS_NEIGHBOURS``-th nearest neighbour. On a square grid
+of spacing ``h`` the 8th neighbour is a diagonal one (``1.41 h``), so the radius is about ``1.3 h``; a k-th-neighbour
+distance (not a mean) also covers the sparse direction of rows sampled at a grazing angle, and it adapts to clouds
+whose density varies (a close wrist camera beside far fixed ones, voxel-downsampled regions).
+
+The mask is True exactly where the output shows a point; ``rgb`` and ``depth`` are 0 elsewhere.
 """
 
 from __future__ import annotations
@@ -52,14 +64,20 @@ __all__ = [
     "render_points",
 ]
 
-#: ``splat_radius="auto"``: a point's world radius is this times the mean distance to its nearest neighbours.
-AUTO_RADIUS_SCALE = 0.75
-#: ``splat_radius="auto"``: how many nearest neighbours (besides the point itself) the spacing is averaged over.
-AUTO_RADIUS_NEIGHBOURS = 4
+#: ``splat_radius="auto"``: a point's radius is this times the distance to its k-th nearest neighbour.
+AUTO_RADIUS_SCALE = 0.9
+#: ``splat_radius="auto"``: k, the nearest neighbour (besides the point itself) whose distance sets the radius.
+AUTO_RADIUS_NEIGHBOURS = 8
+#: Discs within this many radii (or 1 % of the depth, if larger) behind the front one are the same surface.
+SURFACE_TOLERANCE_RADII = 2.5
+SURFACE_TOLERANCE_REL = 0.01
+#: The largest splat reach considered per chunk is this quantile of the pixels' radii (larger discs are clamped).
+_RADIUS_QUANTILE = 0.99
 
 _EMPTY_KEY = (1 << 63) - 1  # int64 max: no point in this pixel
 _INDEX_MASK = (1 << 32) - 1
-_TARGET_PIXELS_PER_CHUNK = 1 << 19  # poses per chunk so that a chunk's image arrays stay cache-sized
+_CHUNK_PIXELS = {"cpu": 1 << 19, "cuda": 1 << 23}  # pixels of the poses rendered together
+_CHUNK_POINTS = {"cpu": 1 << 23, "cuda": 1 << 27}  # point projections of the poses rendered together
 
 
 @dataclass(frozen=True)
@@ -69,12 +87,25 @@ class SplatResult:
     Attributes:
         rgb: ``(F, H, W, 3) uint8``; 0 where ``mask`` is False.
         depth: ``(F, H, W) float32`` z-depth in metres of the point shown; 0 where ``mask`` is False.
-        mask: ``(F, H, W) bool``; True where a point (or its splat footprint) covers the pixel.
+        mask: ``(F, H, W) bool``; True where a point (or its splat) is shown.
     """
 
     rgb: np.ndarray
     depth: np.ndarray
     mask: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Ctx:
+    """Per-call constants of a render."""
+
+    K: CameraIntrinsics
+    near: float
+    depth_tolerance: float | None
+    max_radius_px: float
+
+
+# ------------------------------------------------------------------------------------------------------ inputs
 
 
 def _resolve_device(device: str | None) -> torch.device:
@@ -86,28 +117,31 @@ def _resolve_device(device: str | None) -> torch.device:
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as err:
-        raise AugmentError(f"render_points device: expected 'cpu', 'cuda' or None, found {device!r}") from err
+        raise AugmentError(f"device: expected 'cpu', 'cuda' or None, found {device!r}") from err
+    if dev.type not in ("cpu", "cuda"):
+        raise AugmentError(f"device: expected 'cpu', 'cuda' or None, found {device!r}")
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise AugmentError("render_points device: 'cuda' requested, but torch finds no CUDA device")
+        raise AugmentError("device: 'cuda' requested, but torch finds no CUDA device")
     return dev
+
+
+def _host(a: Any) -> Any:
+    """Return a torch tensor as a numpy array (other inputs unchanged)."""
+    return a.detach().cpu().numpy() if hasattr(a, "detach") else a
 
 
 def _check_points(points: Any, colors: Any) -> tuple[np.ndarray, np.ndarray]:
     """Return ``(points (N, 3) float32, colors (N, 3) uint8)`` or raise AugmentError naming the problem."""
-    if hasattr(points, "detach"):  # a torch tensor
-        points = points.detach().cpu().numpy()
-    if hasattr(colors, "detach"):
-        colors = colors.detach().cpu().numpy()
-    p = np.asarray(points)
-    c = np.asarray(colors)
-    if p.ndim != 2 or p.shape[1] != 3 or not np.issubdtype(p.dtype, np.number):
+    p = np.asarray(_host(points))
+    c = np.asarray(_host(colors))
+    if p.ndim != 2 or p.shape[1] != 3 or not (np.issubdtype(p.dtype, np.floating) or np.issubdtype(p.dtype, np.integer)):
         raise AugmentError(f"points: expected a numeric array of shape (N, 3), found {p.dtype} {p.shape}")
     if c.shape != p.shape:
         raise AugmentError(f"colors: expected shape {p.shape} (one RGB per point), found {c.shape}")
     if c.dtype != np.uint8:
         raise AugmentError(f"colors: expected uint8 RGB, found {c.dtype}")
-    if p.shape[0] >= 1 << 32:
-        raise AugmentError(f"points: at most 2**32 - 1 points can be rendered, found {p.shape[0]}")
+    if p.shape[0] >= _INDEX_MASK:
+        raise AugmentError(f"points: at most {_INDEX_MASK - 1} points can be rendered, found {p.shape[0]}")
     return np.ascontiguousarray(p, dtype=np.float32), np.ascontiguousarray(c)
 
 
@@ -115,7 +149,10 @@ def _check_poses(poses: Any) -> np.ndarray:
     """Return ``(F, 4, 4) float64`` validated rigid transforms or raise AugmentError."""
     from dynarend_data.geometry.se3 import as_transform
 
-    arr = np.asarray(poses, dtype=np.float64)
+    try:
+        arr = np.asarray(_host(poses), dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise AugmentError(f"poses: expected a numeric (F, 4, 4) array, found {type(poses).__name__}") from err
     if arr.shape == (4, 4):
         arr = arr[None]
     if arr.ndim != 3 or arr.shape[1:] != (4, 4) or arr.shape[0] == 0:
@@ -131,67 +168,68 @@ def point_radii(
 ) -> np.ndarray:
     """Estimate each point's splat radius in metres from the local spacing of the cloud.
 
-    The radius is ``scale`` times the mean distance to the point's ``neighbours`` nearest other points (open3d's
-    nearest-neighbour search). Compute it once per cloud and pass it as ``splat_radius`` to every
-    :func:`render_points` call of that cloud; ``splat_radius="auto"`` computes it on each call.
+    The radius is ``scale`` times the distance to the point's ``neighbours``-th nearest other point (open3d's
+    nearest-neighbour search, about 0.5 s for 300k points on 2 cores). Compute it once per cloud and pass it as
+    ``splat_radius`` to every :func:`render_points` call of that cloud; ``splat_radius="auto"`` computes it on each
+    call.
 
     Args:
-        points: ``(N, 3)`` points in metres.
-        neighbours: nearest neighbours averaged over (at least 1).
-        scale: factor on the mean neighbour distance (0.75 closes the gaps of a regular grid).
+        points: ``(N, 3)`` points in metres; non-finite points get radius 0 and are ignored as neighbours.
+        neighbours: which nearest neighbour's distance is used (>= 1; fewer points than that: the farthest).
+        scale: factor on that distance (>= 0).
 
     Returns:
-        ``(N,) float32`` radii in metres; 0 for a cloud of a single point (and for duplicates of it).
+        ``(N,) float32`` radii in metres (all 0 for a cloud of fewer than 2 finite points).
 
     Raises:
-        AugmentError: on a wrong shape or non-positive ``neighbours`` / negative ``scale``.
+        AugmentError: on a wrong shape, ``neighbours < 1`` or a negative ``scale``.
     """
-    p = np.asarray(points.detach().cpu().numpy() if hasattr(points, "detach") else points, dtype=np.float32)
+    p = np.asarray(_host(points), dtype=np.float32)
     if p.ndim != 2 or p.shape[1] != 3:
         raise AugmentError(f"points: expected shape (N, 3), found {p.shape}")
-    if neighbours < 1 or not math.isfinite(scale) or scale < 0:
-        raise AugmentError(f"point_radii: expected neighbours >= 1 and scale >= 0, found {neighbours}, {scale}")
-    n = p.shape[0]
-    if n <= 1:
-        return np.zeros(n, dtype=np.float32)
-    import open3d as o3d
-
+    if isinstance(neighbours, bool) or int(neighbours) != neighbours or neighbours < 1:
+        raise AugmentError(f"point_radii neighbours: expected an integer >= 1, found {neighbours!r}")
+    if not (math.isfinite(scale) and scale >= 0):
+        raise AugmentError(f"point_radii scale: expected a finite number >= 0, found {scale!r}")
+    out = np.zeros(p.shape[0], dtype=np.float32)
     finite = np.isfinite(p).all(axis=1)
     q = np.ascontiguousarray(p[finite])
-    k = min(neighbours + 1, q.shape[0])
+    if q.shape[0] < 2:
+        return out
+    import open3d as o3d
+
+    k = min(int(neighbours) + 1, q.shape[0])
     nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor.from_numpy(q))
     nns.knn_index()
     _, dist2 = nns.knn_search(o3d.core.Tensor.from_numpy(q), k)
-    d2 = np.maximum(dist2.numpy(), 0.0)
-    import os
-    if os.environ.get('RAD_MODE','mean')=='kth':
-        d = np.sqrt(d2[:, -1]) if k > 1 else np.zeros(q.shape[0])
-    else:
-        d = np.sqrt(d2[:, 1:]).mean(axis=1) if k > 1 else np.zeros(q.shape[0])
-    out = np.zeros(n, dtype=np.float32)
-    out[finite] = (scale * d).astype(np.float32)
+    out[finite] = (scale * np.sqrt(np.maximum(dist2.numpy()[:, k - 1], 0.0))).astype(np.float32)
     return out
 
 
 def _resolve_radii(splat_radius: Any, points: np.ndarray) -> np.ndarray | float:
-    """Return the world radius per point (array) or for all points (float) from ``splat_radius``."""
+    """Return the world radius per point (array) or of every point (float) from ``splat_radius``."""
     if isinstance(splat_radius, str):
         if splat_radius != "auto":
-            raise AugmentError(f"splat_radius: expected 'auto', a number of metres or (N,) radii, found {splat_radius!r}")
+            raise AugmentError(
+                f"splat_radius: expected 'auto', a radius in metres or (N,) radii, found {splat_radius!r}"
+            )
         return point_radii(points)
-    if hasattr(splat_radius, "detach"):
-        splat_radius = splat_radius.detach().cpu().numpy()
-    r = np.asarray(splat_radius, dtype=np.float64)
+    try:
+        r = np.asarray(_host(splat_radius), dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise AugmentError(f"splat_radius: expected 'auto', a radius in metres or (N,) radii, found {splat_radius!r}") from err
     if r.ndim == 0:
         if not math.isfinite(float(r)) or float(r) < 0:
             raise AugmentError(f"splat_radius: expected a finite radius >= 0 metres, found {float(r)!r}")
         return float(r)
-    if r.shape != (points.shape[0],) or not np.all(np.isfinite(r)) or np.any(r < 0):
-        raise AugmentError(
-            f"splat_radius: expected one finite radius >= 0 per point, shape ({points.shape[0]},), found "
-            f"shape {r.shape}" + ("" if r.shape != (points.shape[0],) else " with negative or non-finite values")
-        )
+    if r.shape != (points.shape[0],):
+        raise AugmentError(f"splat_radius: expected one radius per point, shape ({points.shape[0]},), found {r.shape}")
+    if not np.all(np.isfinite(r)) or np.any(r < 0):
+        raise AugmentError("splat_radius: expected finite per-point radii >= 0, found negative or non-finite values")
     return r.astype(np.float32)
+
+
+# ------------------------------------------------------------------------------------------------------ render
 
 
 def render_points(
@@ -201,38 +239,38 @@ def render_points(
     poses: Any,
     *,
     splat_radius: float | Literal["auto"] | np.ndarray = "auto",
-    device: str | None = "cpu",
+    device: str | None = None,
     near: float = 1e-3,
     depth_tolerance: float | None = None,
     max_radius_px: float = 8.0,
-    edge_filter: bool = True,
+    trim_boundary: bool = True,
+    edge_filter: float | None = None,
 ) -> SplatResult:
     """Render a coloured point cloud into F poses with a z-buffer and (optionally) footprint splats.
 
     See the module docstring for the method. ``splat_radius=0`` is a pure z-buffer (one pixel per point, nearest
-    wins), the same output as open3d's ``PointCloud.project_to_rgbd_image``.
+    wins), the output of open3d's ``PointCloud.project_to_rgbd_image``.
 
     Args:
         points: ``(N, 3)`` points in the base frame, metres (numpy or torch); non-finite points are skipped.
         colors: ``(N, 3) uint8`` RGB per point.
-        intrinsics: pinhole intrinsics of the rendered images (no distortion), ``W x H``.
+        intrinsics: pinhole intrinsics (no distortion) of the ``W x H`` images rendered.
         poses: ``(F, 4, 4)`` (or one ``(4, 4)``) camera poses ``T_base_cam``.
-        splat_radius: world-space radius of every point's disc in metres (0 = no splatting), an ``(N,)`` array of
-            per-point radii (e.g. from :func:`point_radii`, computed once per cloud), or ``"auto"`` (default:
-            :func:`point_radii` on this cloud).
-        device: ``"cpu"``, ``"cuda"`` (``"cuda:1"``, ...) or ``None`` for CUDA when available.
-        near: points with camera z-depth at or below this (metres) are not rendered.
-        depth_tolerance: depth (metres) behind the front disc within which a covering disc counts as the same
-            surface; ``None`` (default) uses ``max(4 * r_front, 0.01 * z_front)`` with ``r_front`` the front disc's
-            world radius.
-        max_radius_px: largest splat radius in pixels (a point very close to the camera is clamped to this).
-        edge_filter: drop rendered pixels at depth edges, where the depth range over the pixel's 3x3 rendered
-            neighbours exceeds this fraction of its depth (GEN3C's flying-pixel test, applied to the output: the
-            pixels either side of a silhouette, where a point renderer is least reliable). ``None`` keeps them
-            (with ``splat_radius=0``: a pure z-buffer).
+        splat_radius: world radius of every point's disc in metres (0: no splatting), ``(N,)`` per-point radii
+            (e.g. :func:`point_radii`, computed once per cloud), or ``"auto"``: :func:`point_radii` of this cloud.
+        device: ``"cpu"``, ``"cuda"`` (``"cuda:1"``, ...) or ``None``: CUDA when torch has it, else CPU.
+        near: points at camera z-depth at or below this (metres) are not rendered.
+        depth_tolerance: when splatting, how far (metres) behind the front disc a covering disc is still the same
+            surface; ``None``: ``max(2.5 r, 0.01 z)`` with ``r`` the front disc's radius and ``z`` its depth.
+        max_radius_px: largest splat radius in pixels (discs of points very close to the camera are clamped).
+        trim_boundary: when splatting, drop rendered pixels that have an unrendered 4-neighbour in the image (the
+            outline against empty background is uncertain by about half a point spacing). No effect without
+            splatting.
+        edge_filter: if set, also drop rendered pixels whose 3x3 rendered neighbourhood spans more than this
+            fraction of their depth (GEN3C's flying-pixel test, on the output: both sides of every silhouette).
 
     Returns:
-        The rendered ``rgb``, ``depth`` and ``mask`` (numpy, on the host), each ``(F, H, W, ...)``.
+        The rendered ``rgb``, ``depth`` and ``mask``, numpy on the host.
 
     Raises:
         AugmentError: on a wrong shape or dtype, distorted intrinsics, invalid poses or options, or an unusable
@@ -240,17 +278,20 @@ def render_points(
     """
     import torch
 
+    if not isinstance(intrinsics, CameraIntrinsics):
+        raise AugmentError(f"intrinsics: expected CameraIntrinsics, found {type(intrinsics).__name__}")
     if intrinsics.is_distorted:
         raise AugmentError(
             f"intrinsics: expected a pinhole camera without distortion, found model {intrinsics.distortion_model!r} "
             f"with D={list(intrinsics.D)} (render into intrinsics.without_distortion())"
         )
-    if not (math.isfinite(near) and near > 0):
-        raise AugmentError(f"near: expected a finite distance > 0 metres, found {near!r}")
+    for name, value, low_ok in (("near", near, False), ("max_radius_px", max_radius_px, True)):
+        if not (math.isfinite(value) and (value >= 0 if low_ok else value > 0)):
+            raise AugmentError(f"{name}: expected a finite number {'>=' if low_ok else '>'} 0, found {value!r}")
     if depth_tolerance is not None and not (math.isfinite(depth_tolerance) and depth_tolerance >= 0):
         raise AugmentError(f"depth_tolerance: expected a finite distance >= 0 metres or None, found {depth_tolerance!r}")
-    if not (math.isfinite(max_radius_px) and max_radius_px >= 0):
-        raise AugmentError(f"max_radius_px: expected a finite number >= 0, found {max_radius_px!r}")
+    if edge_filter is not None and not (math.isfinite(edge_filter) and edge_filter > 0):
+        raise AugmentError(f"edge_filter: expected a fraction > 0 or None, found {edge_filter!r}")
     pts, cols = _check_points(points, colors)
     T = _check_poses(poses)
     radii = _resolve_radii(splat_radius, pts)
@@ -259,128 +300,110 @@ def render_points(
 
     finite = np.isfinite(pts).all(axis=1)
     if not finite.all():
-        keep = np.flatnonzero(finite)
-        pts, cols = pts[keep], cols[keep]
+        pts, cols = pts[finite], cols[finite]
         if isinstance(radii, np.ndarray):
-            radii = radii[keep]
+            radii = radii[finite]
     N = pts.shape[0]
     rgb = torch.zeros((F, H, W, 3), dtype=torch.uint8, device=dev)
     depth = torch.zeros((F, H, W), dtype=torch.float32, device=dev)
     mask = torch.zeros((F, H, W), dtype=torch.bool, device=dev)
-    if N == 0:
-        return SplatResult(rgb.cpu().numpy(), depth.cpu().numpy(), mask.cpu().numpy())
-
-    P = torch.from_numpy(pts).to(dev)
-    C = torch.from_numpy(cols).to(dev)
-    R_world = torch.from_numpy(radii).to(dev) if isinstance(radii, np.ndarray) else None
-    splat = R_world is not None or float(radii) > 0
-    # Camera-from-base rotation and translation per pose, float32 on the device.
-    R_cb = torch.from_numpy(np.ascontiguousarray(np.swapaxes(T[:, :3, :3], 1, 2))).to(dev, torch.float32)
-    t_cb = torch.from_numpy(-(np.swapaxes(T[:, :3, :3], 1, 2) @ T[:, :3, 3:])[..., 0]).to(dev, torch.float32)
-    ctx = _Ctx(intrinsics, near, depth_tolerance, max_radius_px)
-    chunk = max(1, min(F, _TARGET_PIXELS_PER_CHUNK // max(H * W, 1), (1 << 23) // max(N, 1)))
-    PT = P.T.contiguous()
-    for f0 in range(0, F, chunk):
-        f1 = min(F, f0 + chunk)
-        if not splat:
-            hit, idx, z, u, v = _zbuffer(PT, R_cb[f0:f1], t_cb[f0:f1], ctx)
-        else:
-            r_pts = R_world if R_world is not None else torch.full((), float(radii), device=dev)
-            hit, idx, z, u, v = _zbuffer(PT, R_cb[f0:f1], t_cb[f0:f1], ctx, r_pts)
-            r_world = R_world[idx.clamp_min(0)] if R_world is not None else torch.full_like(z, float(radii))
-            hit, idx, z = _splat(hit, idx, z, u, v, r_world, ctx)
-        if edge_filter:
-            r_chosen = R_world[idx.clamp_min(0)] if R_world is not None else torch.full_like(z, float(radii))
-            tol = (
-                torch.full_like(z, depth_tolerance)
-                if depth_tolerance is not None
-                else torch.maximum(4.0 * r_chosen, 0.01 * z)
-            )
-            hit = hit & ~_depth_edges(z, hit, tol)
-        safe = idx.clamp_min(0)
-        rgb[f0:f1] = torch.where(hit[..., None], C[safe], torch.zeros((), dtype=torch.uint8, device=dev))
-        depth[f0:f1] = torch.where(hit, z, torch.zeros((), device=dev))
-        mask[f0:f1] = hit
+    splat = isinstance(radii, np.ndarray) or radii > 0
+    if N > 0:
+        PT = torch.from_numpy(np.ascontiguousarray(pts.T)).to(dev)
+        C = torch.from_numpy(cols).to(dev)
+        r_pts = (
+            torch.from_numpy(radii).to(dev)
+            if isinstance(radii, np.ndarray)
+            else torch.full((N,), float(radii), device=dev)
+        )
+        # Pixel-from-base projection per pose, with the +0.5 of pixel rounding folded into the principal point.
+        Kh = np.array([[intrinsics.fx, 0.0, intrinsics.cx + 0.5], [0.0, intrinsics.fy, intrinsics.cy + 0.5], [0, 0, 1]])
+        R_cb = np.swapaxes(T[:, :3, :3], 1, 2)
+        t_cb = -(R_cb @ T[:, :3, 3:])
+        A = torch.from_numpy(Kh @ R_cb).to(dev, torch.float32)
+        b = torch.from_numpy(Kh @ t_cb).to(dev, torch.float32)
+        ctx = _Ctx(intrinsics, near, depth_tolerance, max_radius_px)
+        kind = "cuda" if dev.type == "cuda" else "cpu"
+        chunk = max(1, min(F, _CHUNK_PIXELS[kind] // (H * W), _CHUNK_POINTS[kind] // N))
+        for f0 in range(0, F, chunk):
+            f1 = min(F, f0 + chunk)
+            hit, idx, z, du, dv = _zbuffer(PT, A[f0:f1], b[f0:f1], ctx, r_pts if splat else None)
+            if splat:
+                hit, idx, z = _splat(hit, idx, z, du, dv, r_pts[idx.clamp_min(0)], ctx)
+                if trim_boundary:
+                    hit = hit & ~_boundary(hit)
+            if edge_filter is not None:
+                hit = hit & ~_depth_edges(z, hit, edge_filter)
+            rgb[f0:f1] = C[idx.clamp_min(0)] * hit[..., None]
+            depth[f0:f1] = torch.where(hit, z, torch.zeros((), device=dev))
+            mask[f0:f1] = hit
     return SplatResult(rgb.cpu().numpy(), depth.cpu().numpy(), mask.cpu().numpy())
 
 
-@dataclass(frozen=True)
-class _Ctx:
-    """Per-call constants of a render."""
-
-    K: CameraIntrinsics
-    near: float
-    depth_tolerance: float | None
-    max_radius_px: float
-
-
 def _zbuffer(
-    PT: torch.Tensor, R_cb: torch.Tensor, t_cb: torch.Tensor, ctx: _Ctx, r_world: torch.Tensor | None = None
+    PT: torch.Tensor, A: torch.Tensor, b: torch.Tensor, ctx: _Ctx, r_world: torch.Tensor | None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Render the nearest point per pixel for a chunk of poses (pass 1).
+    """Pass 1 for a chunk of poses: one point per pixel.
 
     Without ``r_world`` each pixel keeps its nearest point (a pure z-buffer). With it, each pixel keeps, among its
-    points on the front surface (within the same-surface depth tolerance of the nearest), the one whose projection
-    is closest to the pixel centre: the best colour sample of that surface for the pixel.
+    points within the same-surface tolerance of its nearest, the one projecting closest to the pixel centre.
 
     Args:
         PT: ``(3, N) float32`` points, transposed.
-        R_cb: ``(Fc, 3, 3)`` camera-from-base rotations.
-        t_cb: ``(Fc, 3)`` camera-from-base translations.
+        A: ``(Fc, 3, 3)`` ``K' @ R_cam_base`` per pose (``K'`` with ``c + 0.5``).
+        b: ``(Fc, 3, 1)`` ``K' @ t_cam_base`` per pose.
         ctx: the render's constants.
-        r_world: ``(N,)`` or scalar-shaped ``()`` world radius of the points (metres), or None.
+        r_world: ``(N,)`` point radii in metres, or None for the pure z-buffer.
 
     Returns:
         ``(hit, idx, z, du, dv)``, each ``(Fc, H, W)``: whether a point landed in the pixel, its index (-1 for
-        none), its z-depth, and the offset of its exact projection from the pixel centre (pixels, in [-0.5, 0.5]).
+        none), its z-depth (0 for none), and the offset of its exact projection from the pixel centre in pixels
+        (``[-0.5, 0.5)``; zeros without ``r_world``).
     """
     import torch
 
-    K = ctx.K
-    H, W = K.height, K.width
-    Fc, N = R_cb.shape[0], PT.shape[1]
+    H, W = ctx.K.height, ctx.K.width
+    Fc, N = A.shape[0], PT.shape[1]
     dev = PT.device
-    cam = torch.baddbmm(t_cb[:, :, None], R_cb, PT.expand(Fc, 3, N))  # (Fc, 3, N)
-    x, y, z = cam[:, 0], cam[:, 1], cam[:, 2]
-    valid = z > ctx.near
-    inv_z = torch.where(valid, z, torch.ones((), device=dev)).reciprocal_()
-    u = (x * inv_z).mul_(K.fx).add_(K.cx).clamp_(-1.0, float(W))
-    v = (y * inv_z).mul_(K.fy).add_(K.cy).clamp_(-1.0, float(H))
-    ui = torch.floor(u + 0.5).to(torch.int64)
-    vi = torch.floor(v + 0.5).to(torch.int64)
-    valid &= (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-    frame = torch.arange(Fc, device=dev, dtype=torch.int64)[:, None] * (H * W)
-    pix = torch.where(valid, vi * W + ui + frame, Fc * H * W)  # invalid points go to a spare slot
-    zc = torch.where(valid, z, torch.ones((), device=dev))
+    spare = Fc * H * W  # invalid points are scattered into this extra slot
+    h = torch.baddbmm(b, A, PT.expand(Fc, 3, N))  # (Fc, 3, N): (u + 0.5) z, (v + 0.5) z, z
+    z = h[:, 2]
+    inv_z = z.reciprocal()
+    uf = h[:, 0] * inv_z  # u + 0.5: the pixel column is floor(uf)
+    vf = h[:, 1] * inv_z
+    valid = (z > ctx.near) & (uf >= 0) & (uf < W) & (vf >= 0) & (vf < H)
+    ui = uf.floor()
+    vi = vf.floor()
+    frame = torch.arange(0, spare, H * W, device=dev, dtype=torch.int64)[:, None]
+    pix = torch.where(valid, torch.addcmul(ui, vi, torch.full((), float(W), device=dev)).long() + frame, spare)
     point_index = torch.arange(N, device=dev, dtype=torch.int64)
     if r_world is None:
-        key = (zc.view(torch.int32).to(torch.int64) << 32) | point_index
+        key = (z.view(torch.int32).long() << 32) | point_index
     else:
-        z_min = torch.full((Fc * H * W + 1,), math.inf, device=dev)
-        z_min.scatter_reduce_(0, pix.reshape(-1), zc.reshape(-1), reduce="amin", include_self=True)
+        z_min = torch.full((spare + 1,), math.inf, device=dev)
+        z_min.scatter_reduce_(0, pix.view(-1), z.reshape(-1), reduce="amin", include_self=True)
         z_pix = z_min[pix]
-        same = zc <= z_pix + torch.maximum(4.0 * r_world, 0.01 * z_pix)
-        pix = torch.where(same, pix, Fc * H * W)
-        d2 = (u - ui).square_() + (v - vi).square_()  # <= 0.5: fits 30 bits once scaled by 2**30
-        key = ((d2 * float(1 << 30)).to(torch.int64) << 32) | point_index
-    buf = torch.full((Fc * H * W + 1,), _EMPTY_KEY, dtype=torch.int64, device=dev)
-    buf.scatter_reduce_(0, pix.reshape(-1), key.reshape(-1), reduce="amin", include_self=True)
+        tol = torch.maximum(SURFACE_TOLERANCE_RADII * r_world, SURFACE_TOLERANCE_REL * z_pix)
+        if ctx.depth_tolerance is not None:
+            tol = torch.full_like(z_pix, ctx.depth_tolerance)
+        pix = torch.where(z <= z_pix + tol, pix, spare)
+        d2 = (uf - ui - 0.5).square_() + (vf - vi - 0.5).square_()  # < 0.5: fits in 30 bits once scaled
+        key = ((d2 * float(1 << 30)).long() << 32) | point_index
+    buf = torch.full((spare + 1,), _EMPTY_KEY, dtype=torch.int64, device=dev)
+    buf.scatter_reduce_(0, pix.view(-1), key.view(-1), reduce="amin", include_self=True)
     buf = buf[:-1].view(Fc, H, W)
     hit = buf != _EMPTY_KEY
     idx = torch.where(hit, buf & _INDEX_MASK, -1)
-    # Depth and sub-pixel position of each pixel's winner (the position for the footprint test of pass 2).
-    flat = (torch.arange(Fc, device=dev, dtype=torch.int64)[:, None, None] * N + idx.clamp_min(0)).reshape(-1)
+    zero = torch.zeros((), device=dev)
     if r_world is None:
-        zbuf = (buf >> 32).to(torch.int32).view(torch.float32)
-    else:
-        zbuf = zc.reshape(-1)[flat].view(Fc, H, W)
-    zbuf = torch.where(hit, zbuf, torch.zeros((), device=dev))
-    gu = u.reshape(-1)[flat].view(Fc, H, W)
-    gv = v.reshape(-1)[flat].view(Fc, H, W)
-    cols = torch.arange(W, device=dev, dtype=torch.float32)
-    rows = torch.arange(H, device=dev, dtype=torch.float32)[:, None]
-    du = torch.where(hit, gu - cols, torch.zeros((), device=dev))
-    dv = torch.where(hit, gv - rows, torch.zeros((), device=dev))
+        zbuf = torch.where(hit, (buf >> 32).int().view(torch.float32), zero)
+        return hit, idx, zbuf, torch.zeros_like(zbuf), torch.zeros_like(zbuf)
+    flat = (frame.view(Fc, 1, 1) // (H * W) * N + idx.clamp_min(0)).view(-1)
+    zbuf = torch.where(hit, z.reshape(-1)[flat].view(Fc, H, W), zero)
+    cols = torch.arange(W, device=dev, dtype=torch.float32) + 0.5
+    rows = torch.arange(H, device=dev, dtype=torch.float32)[:, None] + 0.5
+    du = torch.where(hit, uf.reshape(-1)[flat].view(Fc, H, W) - cols, zero)
+    dv = torch.where(hit, vf.reshape(-1)[flat].view(Fc, H, W) - rows, zero)
     return hit, idx, zbuf, du, dv
 
 
@@ -393,15 +416,15 @@ def _splat(
     r_world: torch.Tensor,
     ctx: _Ctx,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Close holes by footprint splatting of the per-pixel nearest points (pass 2).
+    """Pass 2 for a chunk of poses: footprint splatting with closing (see the module docstring).
 
     Args:
-        hit: ``(Fc, H, W) bool`` pixels with a point (pass 1).
+        hit: ``(Fc, H, W) bool`` pixels with a point after pass 1.
         idx: ``(Fc, H, W) int64`` index of that point (-1 for none).
         z: ``(Fc, H, W) float32`` its depth.
-        du: ``(Fc, H, W) float32`` its projection's x offset from the pixel centre.
+        du: ``(Fc, H, W) float32`` its projection's x offset from the pixel centre, pixels.
         dv: ``(Fc, H, W) float32`` its projection's y offset.
-        r_world: ``(Fc, H, W) float32`` its world radius in metres.
+        r_world: ``(Fc, H, W) float32`` its radius in metres.
         ctx: the render's constants.
 
     Returns:
@@ -412,110 +435,101 @@ def _splat(
 
     dev = z.device
     Fc, H, W = z.shape
-    inf = torch.full((), math.inf, device=dev)
-    zero = torch.zeros((), device=dev)
-    f = math.sqrt(ctx.K.fx * ctx.K.fy)
-    r_px = torch.where(hit, r_world * f / torch.where(hit, z, torch.ones((), device=dev)), -1.0)
     if not bool(hit.any()):
         return hit, idx, z
-    # The largest footprint considered: a high quantile of the radii (a few isolated points with huge radii would
-    # otherwise make every pixel look far), capped by max_radius_px; larger discs are clamped to it.
+    inf = torch.full((), math.inf, device=dev)
+    zero = torch.zeros((), device=dev)
+    one = torch.ones((), device=dev)
+    f = math.sqrt(ctx.K.fx * ctx.K.fy)
+    r_px = torch.where(hit, r_world * f / torch.where(hit, z, one), -1.0)
+    # The largest reach considered: a high quantile of the radii, so that a few isolated points with huge radii
+    # do not make every pixel look far (their discs are clamped to it), and at most max_radius_px.
     r_hit = r_px[hit]
-    if r_hit.numel() > 1000:
-        r_cap = float(torch.kthvalue(r_hit.cpu(), max(1, int(float(__import__('os').environ.get('SPLAT_Q','0.999')) * r_hit.numel()))).values)
-    else:
-        r_cap = float(r_hit.max())
-    r_cap = min(r_cap, ctx.max_radius_px)
-    K = int(math.floor(r_cap + 0.5)) if r_cap > 0 else 0
+    q = max(1, math.ceil(_RADIUS_QUANTILE * r_hit.numel()))
+    r_cap = min(float(torch.kthvalue(r_hit, q).values), ctx.max_radius_px)
+    # A disc at offset d (|d_x|, |d_y| <= 0.5) from its pixel centre reaches the neighbour at offset o when
+    # |o - d| <= r: possible for (|o_x| - 0.5)^2 + (|o_y| - 0.5)^2 <= r^2.
+    K = math.floor(r_cap + 0.5) if r_cap > 0 else 0
     offsets = [
         (ox, oy)
         for oy in range(-K, K + 1)
         for ox in range(-K, K + 1)
-        if (ox, oy) != (0, 0) and (max(abs(ox) - 0.5, 0.0) ** 2 + max(abs(oy) - 0.5, 0.0) ** 2) <= r_cap * r_cap
+        if (ox, oy) != (0, 0) and (max(abs(ox) - 0.5, 0.0) ** 2 + max(abs(oy) - 0.5, 0.0) ** 2) <= r_cap**2
     ]
     if not offsets:
         return hit, idx, z
     r_px = r_px.clamp_(max=r_cap)
-    import os
-    if os.environ.get('SPLAT_DEBUG'): print('K', K, r_cap, len(offsets))
     zi = torch.where(hit, z, inf)
+    rw = torch.where(hit, r_world, zero)
     pad = (K, K, K, K)
     zp = F_nn.pad(zi, pad, value=math.inf)
     dup = F_nn.pad(du, pad)
     dvp = F_nn.pad(dv, pad)
     r2p = F_nn.pad(r_px * r_px.abs(), pad, value=-1.0)  # signed square: -1 where there is no point
-    rw = torch.where(hit, r_world, zero)
     rwp = F_nn.pad(rw, pad)
+    idxp = F_nn.pad(idx, pad, value=-1)
 
     def window(a: torch.Tensor, ox: int, oy: int) -> torch.Tensor:
+        """The ``(Fc, H, W)`` view of padded ``a`` holding, at each pixel p, the value at p + (ox, oy)."""
         return a[:, K + oy : K + oy + H, K + ox : K + ox + W]
 
-    # 2a. Dilation: the front surface is the nearest disc covering the pixel (a z-buffer over the footprints).
+    # 2a. The front surface: the nearest disc covering the pixel (a z-buffer over the footprints).
     z_front = zi.clone()
-    r_front = rw.clone()  # world radius of the front disc
+    r_front = rw.clone()
     d2s = []
     for ox, oy in offsets:
-        d2 = (window(dup, ox, oy) + ox).square_() + (window(dvp, ox, oy) + oy).square_()
-        d2 = torch.where(d2 <= window(r2p, ox, oy), d2, inf)  # inf: does not cover
+        # Vector from p to the neighbour's point is (o + d); |o + d|^2 with d the neighbour's offset.
+        d2 = (window(dup, ox, oy) + ox).square_().add_((window(dvp, ox, oy) + oy).square_())
+        d2 = torch.where(d2 <= window(r2p, ox, oy), d2, inf)  # inf: does not cover p
         d2s.append(d2)
-        cand = torch.where(torch.isfinite(d2), window(zp, ox, oy), inf)
+        cand = torch.where(d2 < inf, window(zp, ox, oy), inf)
         closer = cand < z_front
         z_front = torch.where(closer, cand, z_front)
         r_front = torch.where(closer, window(rwp, ox, oy), r_front)
-    covered = torch.isfinite(z_front)
-    tol = ctx.depth_tolerance if ctx.depth_tolerance is not None else torch.maximum(4.0 * r_front, 0.01 * z_front)
-    z_lim = z_front + tol
-    # 2b. Erosion (closing): a pixel whose own point is not on the front surface takes the front surface only if
-    # every neighbour within the front disc's reach is covered by it (or by something nearer), so that splats fill
-    # holes inside a surface without growing its silhouette. Outside the image counts as covered.
-    own_front = hit & (zi <= z_lim)
-    reach = torch.where(covered, r_front * f / torch.where(covered, z_front, torch.ones((), device=dev)), zero)
-    reach = reach.clamp_(max=r_cap) + 0.5
+    covered = z_front < inf
+    if ctx.depth_tolerance is not None:
+        z_lim = z_front + ctx.depth_tolerance
+    else:
+        z_lim = z_front + torch.maximum(SURFACE_TOLERANCE_RADII * r_front, SURFACE_TOLERANCE_REL * z_front)
+    # 2b. Closing: take the front surface where the pixel's own point is on it, or where every neighbour within
+    # the front disc's reach is covered by it or by something nearer (outside the image counts as covered).
+    reach = torch.where(covered, r_front * f / torch.where(covered, z_front, one), zero).clamp_(max=r_cap) + 0.5
+    reach2 = reach.square_()
     zfp = F_nn.pad(z_front, pad, value=-math.inf)
-    inside = covered.clone()
+    take_front = covered.clone()
     for ox, oy in offsets:
-        near_enough = (ox * ox + oy * oy) <= reach * reach
-        inside &= ~near_enough | (window(zfp, ox, oy) <= z_lim)
-    take_front = own_front | inside
-    # 2c. Selection: the covering disc closest to the pixel centre, on the front surface where it is taken, else
-    # behind it (the pixel's own background point, typically).
-    on_front = zi <= z_lim
-    ok = hit & (on_front == take_front)
+        take_front &= (window(zfp, ox, oy) <= z_lim) | (reach2 < float(ox * ox + oy * oy))
+    take_front |= zi <= z_lim
+    # 2c. The covering disc of the chosen layer (the front surface, or what lies behind it) closest to the centre.
+    ok = hit & ((zi <= z_lim) == take_front)
     best_d2 = torch.where(ok, du * du + dv * dv, inf)
     best_idx = torch.where(ok, idx, -1)
     best_z = torch.where(ok, zi, inf)
     for (ox, oy), d2 in zip(offsets, d2s):
         zs = window(zp, ox, oy)
-        better = ((zs <= z_lim) == take_front) & (d2 < best_d2)
+        better = (d2 < best_d2) & ((zs <= z_lim) == take_front)
         best_d2 = torch.where(better, d2, best_d2)
-        best_idx = torch.where(better, window(F_nn.pad(idx, pad, value=-1), ox, oy), best_idx)
+        best_idx = torch.where(better, window(idxp, ox, oy), best_idx)
         best_z = torch.where(better, zs, best_z)
-    out_hit = best_idx >= 0
-    return out_hit, best_idx, torch.where(out_hit, best_z, zero)
+    out = best_idx >= 0
+    return out, best_idx, torch.where(out, best_z, zero)
 
 
-def _depth_edges(z: torch.Tensor, mask: torch.Tensor, tol: torch.Tensor) -> torch.Tensor:
-    """Return ``(Fc, H, W) bool``: rendered pixels next to a rendered pixel of another surface.
-
-    Two 8-neighbours are on different surfaces when their depths differ by more than the larger of their
-    same-surface tolerances ``tol`` (the criterion splatting uses), so both pixels either side of a silhouette are
-    flagged while a slanted surface, even at a grazing angle, is not.
-    """
+def _boundary(mask: torch.Tensor) -> torch.Tensor:
+    """Return ``(Fc, H, W) bool``: pixels of ``mask`` with a 4-neighbour outside it (outside the image is inside)."""
     import torch.nn.functional as F_nn
 
-    Fc, H, W = z.shape
-    zp = F_nn.pad(z, (1, 1, 1, 1))
-    mp = F_nn.pad(mask, (1, 1, 1, 1))
-    tp = F_nn.pad(tol, (1, 1, 1, 1))
-    edge = mask.new_zeros(mask.shape)
-    for ox, oy in ((1, 0), (0, 1), (1, 1), (1, -1)):
-        # Compare each pixel with its neighbour at +o; flag both of a differing pair.
-        zn = zp[:, 1 + oy : 1 + oy + H, 1 + ox : 1 + ox + W]
-        mn = mp[:, 1 + oy : 1 + oy + H, 1 + ox : 1 + ox + W]
-        tn = tp[:, 1 + oy : 1 + oy + H, 1 + ox : 1 + ox + W]
-        jump = mask & mn & ((z - zn).abs_() > tol.maximum(tn))
-        edge |= jump
-        # The neighbour at +o of p is p + o: mark it too (shift the jump map by -o into its frame).
-        jp = F_nn.pad(jump, (1, 1, 1, 1))
-        edge |= jp[:, 1 - oy : 1 - oy + H, 1 - ox : 1 - ox + W]
-    return mask & edge
+    H, W = mask.shape[1:]
+    mp = F_nn.pad(mask, (1, 1, 1, 1), value=True)
+    inner = mp[:, 0:H, 1 : W + 1] & mp[:, 2 : H + 2, 1 : W + 1] & mp[:, 1 : H + 1, 0:W] & mp[:, 1 : H + 1, 2 : W + 2]
+    return mask & ~inner
+
+
+def _depth_edges(z: torch.Tensor, mask: torch.Tensor, threshold: float) -> torch.Tensor:
+    """Return ``(Fc, H, W) bool``: rendered pixels whose 3x3 rendered neighbours span more than ``threshold * z``."""
+    import torch
+    import torch.nn.functional as F_nn
+
+    hi = F_nn.max_pool2d(torch.where(mask, z, torch.zeros((), device=z.device))[:, None], 3, 1, 1)[:, 0]
+    lo = -F_nn.max_pool2d(torch.where(mask, -z, torch.full((), -math.inf, device=z.device))[:, None], 3, 1, 1)[:, 0]
+    return mask & ((hi - lo) > threshold * z)

@@ -1,1 +1,11 @@
-"""records stage."""
+"""The records stage: a dataset (episodes, keyframes, augment views) -> sharded WebDataset training samples.
+
+* :mod:`dynarend_data.records.config`: :class:`~dynarend_data.records.config.RecordsConfig`, what a build makes.
+* :mod:`dynarend_data.records.layout`: the sample layout (member keys, dtypes, shapes), its JSON Schema and a checker.
+* :mod:`dynarend_data.records.writer`: :func:`~dynarend_data.records.writer.build_records`, deterministic,
+  atomic and resumable shard writing with ``index.json`` written last.
+* :mod:`dynarend_data.records.reader`: :class:`~dynarend_data.records.reader.RecordsDataset`, a torch
+  ``IterableDataset`` over the shards (shuffling, worker/rank splitting, resuming, safe decoding).
+
+Nothing heavy is imported here: ``import dynarend_data.records`` imports neither torch nor cv2 nor zarr.
+"""

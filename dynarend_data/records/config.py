@@ -1,0 +1,192 @@
+"""Configuration of the records stage (frozen, validated at construction, touches no disk)."""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+__all__ = ["FLOAT16_POINT_LIMIT_M", "RecordsConfig", "parse_frames", "parse_size"]
+
+#: Coordinates of at most this magnitude (metres) round to float16 with an error below 0.49 mm per axis (the
+#: float16 spacing in [1, 2) is 2**-10 m), so below 0.85 mm as a 3D distance: float16 points are only allowed when
+#: the workspace lies inside [-2, 2] m on every axis.
+FLOAT16_POINT_LIMIT_M = 2.0
+
+_UNITS = {
+    "": 1,
+    "b": 1,
+    "kb": 10**3,
+    "mb": 10**6,
+    "gb": 10**9,
+    "tb": 10**12,
+    "k": 10**3,
+    "m": 10**6,
+    "g": 10**9,
+    "kib": 2**10,
+    "mib": 2**20,
+    "gib": 2**30,
+    "tib": 2**40,
+}
+
+
+def parse_size(value: int | str) -> int:
+    """Parse a byte count: an integer, or a number with a unit (``"256MB"``, ``"1.5 GiB"``, ``"512k"``).
+
+    Decimal units (kB, MB, GB, TB; k, M, G) are powers of 1000, binary ones (KiB, MiB, GiB, TiB) powers of 1024.
+
+    Args:
+        value: the size.
+
+    Returns:
+        The size in bytes.
+
+    Raises:
+        ValueError: when ``value`` is not a positive size.
+    """
+    if isinstance(value, bool):
+        raise ValueError(f"expected a size in bytes such as 256MB, found {value!r}")
+    if isinstance(value, int):
+        n = value
+    else:
+        m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:[eE][0-9]+)?)\s*([A-Za-z]*)\s*", str(value))
+        if not m or m.group(2).lower() not in _UNITS:
+            raise ValueError(f"expected a size in bytes such as 256MB, 1GiB or 1000000, found {value!r}")
+        n = int(float(m.group(1)) * _UNITS[m.group(2).lower()])
+    if n < 1:
+        raise ValueError(f"expected a positive size in bytes, found {value!r}")
+    return n
+
+
+def parse_frames(value: str) -> tuple[str, int]:
+    """Parse a frame selection: ``"all"``, ``"keyframes"`` or ``"every:K"``.
+
+    Args:
+        value: the selection.
+
+    Returns:
+        ``(kind, every)`` with ``kind`` one of ``"all"``, ``"keyframes"``, ``"every"`` (``every`` is 1 unless
+        ``kind == "every"``).
+
+    Raises:
+        ValueError: on anything else.
+    """
+    text = str(value).strip().lower()
+    if text in ("all", "keyframes"):
+        return text, 1
+    m = re.fullmatch(r"every[:=]?([0-9]+)", text)
+    if m and int(m.group(1)) >= 1:
+        return "every", int(m.group(1))
+    raise ValueError(f"expected 'all', 'keyframes' or 'every:K' (K >= 1), found {value!r}")
+
+
+class RecordsConfig(BaseModel):
+    """What ``dynarend records`` writes: frame selection, sample contents, resolution and encodings.
+
+    Attributes:
+        shard_size: largest shard in bytes (a shard holding a single larger sample is the only exception);
+            strings with units are accepted (``"256MB"``).
+        frames: which frames become samples: ``"all"``, ``"keyframes"`` or ``"every"`` (every ``every``-th frame,
+            starting at frame 0). ``"every:K"`` is accepted and sets ``every``.
+        every: the step of ``frames="every"``.
+        input: the model input stored per sample: ``"points"`` (fused, cropped, voxelised cloud with colours) or
+            ``"views"`` (the calibrated RGB-D views at t, which are then the ``t.*`` target arrays).
+        input_cameras: cameras fused into the point cloud (default: every camera with depth).
+        max_points: cap on the stored point count (a seeded random subset of the fused cloud when larger).
+        voxel_size: voxel edge of the fused cloud in metres (0: no voxel downsampling).
+        drop_flying: drop depth-edge "flying pixels" before fusing (GEN3C's window test).
+        points_dtype: ``"float16"`` (rounding error < 1 mm inside the workspace, which must then lie within
+            +-2 m) or ``"float32"``.
+        workspace_min: lower corner of the crop box (base frame, metres); PerAct/RVT RLBench bounds by default.
+        workspace_max: upper corner of the crop box.
+        resolution: side of the square target views: the short edge is resized to it, then centre-cropped, with
+            the intrinsics updated (nearest-neighbour for depth and masks, area interpolation for colour).
+        cameras: target cameras (default: all cameras of each episode, in episode order).
+        undistort: remap distorted cameras to pinhole images before resizing, so every stored ``K`` is pinhole.
+        generated_views: generated views of the next keyframe per sample, chosen from the augment folder
+            deterministically from ``seed`` and the sample's key (fewer when fewer exist; 0 = none).
+        generator: the novel-view generator whose RGB to use (default: the first one listed in ``poses.json``;
+            warped views when none ran).
+        depth_estimator: the depth estimator whose depth to use for generated views (default: the first listed;
+            warped depth when none ran).
+        seed: seed of every random choice (generated views, point subsets).
+        depth_encoding: ``"uint16"`` (units of ``depth_scale`` metres, 0 = none) or ``"float16"`` (metres).
+        depth_scale: metres per uint16 depth unit (0.001: millimetres).
+        features: include teacher features from ``augment/<episode>/<keyframe>/features/*.npy`` when present.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    shard_size: int = Field(256 * 10**6, ge=1)
+    frames: Literal["all", "keyframes", "every"] = "all"
+    every: int = Field(1, ge=1)
+    input: Literal["points", "views"] = "points"
+    input_cameras: tuple[str, ...] | None = None
+    max_points: int = Field(16384, ge=1)
+    voxel_size: float = Field(0.005, ge=0.0)
+    drop_flying: bool = True
+    points_dtype: Literal["float16", "float32"] = "float16"
+    workspace_min: tuple[float, float, float] = (-0.3, -0.5, 0.6)
+    workspace_max: tuple[float, float, float] = (0.7, 0.5, 1.6)
+    resolution: int = Field(256, ge=8, le=4096)
+    cameras: tuple[str, ...] | None = None
+    undistort: bool = True
+    generated_views: int = Field(4, ge=0)
+    generator: str | None = None
+    depth_estimator: str | None = None
+    seed: int = 0
+    depth_encoding: Literal["uint16", "float16"] = "uint16"
+    depth_scale: float = Field(0.001, gt=0.0)
+    features: bool = True
+
+    @model_validator(mode="before")
+    @classmethod
+    def _expand_frames(cls, data: Any) -> Any:
+        """Accept ``frames="every:K"`` as ``frames="every", every=K``."""
+        if isinstance(data, dict) and isinstance(data.get("frames"), str):
+            kind, k = parse_frames(data["frames"])
+            data = {**data, "frames": kind}
+            if kind == "every":
+                if "every" in data and data["every"] != k:
+                    raise ValueError(f"frames={data['frames']!r}:{k} disagrees with every={data['every']}")
+                data["every"] = k
+        return data
+
+    @field_validator("shard_size", mode="before")
+    @classmethod
+    def _size(cls, v: Any) -> int:
+        return parse_size(v)
+
+    @field_validator("cameras", "input_cameras")
+    @classmethod
+    def _names(cls, v: tuple[str, ...] | None) -> tuple[str, ...] | None:
+        if v is None:
+            return v
+        if not v:
+            raise ValueError("expected at least one camera name (or null for all), found an empty list")
+        if len(set(v)) != len(v):
+            raise ValueError(f"expected distinct camera names, found {list(v)}")
+        return v
+
+    @model_validator(mode="after")
+    def _check(self) -> RecordsConfig:
+        if self.frames != "every" and self.every != 1:
+            raise ValueError(f"every={self.every} needs frames='every', found frames={self.frames!r}")
+        lo, hi = self.workspace_min, self.workspace_max
+        if not all(math.isfinite(v) for v in (*lo, *hi)) or any(a >= b for a, b in zip(lo, hi)):
+            raise ValueError(f"workspace: expected finite workspace_min < workspace_max per axis, found {lo} / {hi}")
+        if self.points_dtype == "float16" and max(abs(v) for v in (*lo, *hi)) > FLOAT16_POINT_LIMIT_M:
+            raise ValueError(
+                f"points_dtype='float16' keeps points within 1 mm only inside +-{FLOAT16_POINT_LIMIT_M:g} m; the "
+                f"workspace {lo} / {hi} reaches beyond: use points_dtype='float32'"
+            )
+        if self.depth_encoding == "uint16" and self.depth_scale * 65535 < 2.0:
+            raise ValueError(f"depth_scale={self.depth_scale}: uint16 depth would end below 2 m; use at least 3.1e-5")
+        return self
+
+    @property
+    def frames_spec(self) -> str:
+        """The frame selection as the CLI spells it: ``all``, ``keyframes`` or ``every:K``."""
+        return f"every:{self.every}" if self.frames == "every" else self.frames

@@ -1,0 +1,499 @@
+"""Stream the samples of a records folder: a torch ``IterableDataset`` with shuffling, splitting and resuming.
+
+:class:`RecordsDataset` reads ``index.json`` and the shards it lists: a small tar header parser (ustar, PAX and
+GNU long names, checksums checked) finds each member's offset without reading data, then one plain read per sample
+fills one buffer that the decoded arrays share. Member names are checked before anything is read: a name
+containing ``..``, an absolute name, or a member that is not a regular file (a link, a device, a folder) is refused
+with :class:`~dynarend_data.errors.RecordsError`, as is a pickle-type member (``.pkl``, ``.pickle``, ``.pyd``,
+``.pt``, ``.pth``): nothing is ever unpickled. ``.npy`` members are decoded by parsing their header (object dtypes are
+refused, as ``np.load(..., allow_pickle=False)`` does), ``.json`` with :mod:`json`, ``.txt`` as text; other members
+stay bytes.
+
+**The epoch order.** The samples' unshuffled order is the index's: shards in order, samples in tar order (global
+index ``g``). With ``shuffle``, the epoch order is a fixed function of ``(seed, epoch)`` only: the unshuffled
+sequence is cut into blocks of ``block_size`` consecutive samples, the blocks are permuted (which mixes shards)
+and each block's samples are permuted (within shards). It does not depend on how many workers or ranks read it.
+
+**Splitting.** Position ``i`` of the epoch order (after ``skip``) goes to DDP rank ``i % world_size`` and, within a
+rank, to DataLoader worker ``(i // world_size) % num_workers``: every sample goes to exactly one (rank, worker), and
+a rank sees the same samples whatever its number of workers. Ranks get ``len(range(rank, n, world_size))`` samples
+each (they differ by at most one).
+
+**Resuming.** ``skip=n`` drops the first ``n`` positions of the epoch order. When every rank has consumed the same
+number of samples and every worker whole batches in turn (a number of steps that is a multiple of
+``num_workers``), the samples consumed are exactly the first ``steps * batch_size * world_size`` positions, so
+``skip`` = that count resumes exactly where training stopped, shuffled or not.
+
+torch is imported by this module (the class derives from ``torch.utils.data.IterableDataset``); importing
+:mod:`dynarend_data.records` does not import it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from collections import OrderedDict
+from collections.abc import Collection, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset
+
+from dynarend_data.errors import FormatError, RecordsError
+from dynarend_data.formats.records import RecordsIndex, ShardEntry
+from dynarend_data.records.layout import decode_prefix
+
+__all__ = ["PICKLE_EXTENSIONS", "RecordsDataset", "decode_member", "scan_shard"]
+
+#: Extensions of members that would need unpickling to decode: always refused.
+PICKLE_EXTENSIONS = frozenset({"pkl", "pickle", "pyd", "pt", "pth"})
+_OPEN_FILES = 8
+
+
+@dataclass(frozen=True)
+class _Member:
+    """A member of a sample: its suffix after the sample prefix, offset of its data in the shard, size."""
+
+    suffix: str
+    offset: int
+    size: int
+
+
+@dataclass(frozen=True)
+class _SampleRef:
+    """Where one sample's members lie in its shard."""
+
+    prefix: str
+    members: tuple[_Member, ...]
+
+
+_REGULAR = (b"0", b"\0", b"7")
+_ZERO_BLOCK = bytes(512)
+
+
+def _check_name(shard: Path, name: str, typeflag: bytes) -> tuple[str, str]:
+    """Refuse unsafe members; return ``(prefix, suffix)`` split at the first dot of the basename (WebDataset)."""
+    if ".." in name or name.startswith(("/", "\\")) or (len(name) > 1 and name[1] == ":"):
+        raise RecordsError(f"{shard}: member {name!r}: refusing a name with '..' or an absolute path")
+    if typeflag not in _REGULAR:
+        raise RecordsError(f"{shard}: member {name!r}: refusing a member that is not a regular file (tar type "
+                           f"{typeflag!r})")
+    slash = name.rfind("/")
+    dot = name.find(".", slash + 1)
+    if dot <= slash + 1:
+        raise RecordsError(f"{shard}: member {name!r}: expected <key>.<field>.<ext>, found no key or no extension")
+    ext = name.rsplit(".", 1)[-1].lower()
+    if ext in PICKLE_EXTENSIONS:
+        raise RecordsError(f"{shard}: member {name!r}: refusing a pickle-type member (.{ext}); records never "
+                           f"unpickle")
+    return name[:dot], name[dot + 1 :]
+
+
+def _octal(field: bytes, what: str) -> int:
+    """A numeric tar header field: octal text, or base-256 when the high bit of the first byte is set."""
+    if field and field[0] & 0x80:
+        return int.from_bytes(bytes([field[0] & 0x7F]) + field[1:], "big")
+    text = field.split(b"\0", 1)[0].strip()
+    try:
+        return int(text, 8) if text else 0
+    except ValueError:
+        raise ValueError(f"{what}: not an octal number: {text!r}") from None
+
+
+def _pax(data: bytes) -> dict[str, str]:
+    """Parse the records of a PAX extended header (one ``<len> <key>=<value>`` line each)."""
+    out: dict[str, str] = {}
+    pos = 0
+    while pos < len(data) and data[pos] != 0:
+        sp = data.index(b" ", pos)
+        length = int(data[pos:sp])
+        key, _, value = data[sp + 1 : pos + length - 1].partition(b"=")
+        out[key.decode("utf-8")] = value.decode("utf-8", "surrogateescape")
+        pos += length
+    return out
+
+
+def _tar_members(fh: Any, path: Path) -> Iterator[tuple[str, bytes, int, int]]:
+    """Yield ``(name, typeflag, data offset, size)`` of every tar member, reading headers only.
+
+    Handles ustar names with a prefix, PAX extended headers (``path``, ``size``) and GNU long names; checks each
+    header's checksum and that every member's data lies inside the file.
+    """
+    file_size = fh.seek(0, 2)
+    pos = 0
+    long_name: str | None = None
+    pax: dict[str, str] = {}
+    while True:
+        fh.seek(pos)
+        block = fh.read(512)
+        if len(block) < 512 or block == _ZERO_BLOCK:
+            if 0 < len(block) < 512:
+                raise ValueError(f"truncated tar header at byte {pos}")
+            return
+        chksum = _octal(block[148:156], "checksum")
+        if chksum != sum(block[:148]) + 256 + sum(block[156:]):
+            raise ValueError(f"bad tar header checksum at byte {pos}")
+        name_b = block[0:100].split(b"\0", 1)[0]
+        if block[257:262] == b"ustar":
+            prefix = block[345:500].split(b"\0", 1)[0]
+            if prefix:
+                name_b = prefix + b"/" + name_b
+        size = _octal(block[124:136], "size")
+        typeflag = block[156:157]
+        data_off = pos + 512
+        if data_off + size > file_size:
+            raise ValueError(f"member at byte {pos}: its {size} bytes run past the end of the {file_size}-byte file")
+        pos = data_off + size + (-size) % 512
+        if typeflag in (b"x", b"g", b"L", b"K"):
+            fh.seek(data_off)
+            data = fh.read(size)
+            if typeflag == b"x":
+                pax = _pax(data)
+            elif typeflag == b"L":
+                long_name = data.split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
+            continue  # global headers and GNU long link names are not needed
+        name = pax.get("path") or long_name or name_b.decode("utf-8", "surrogateescape")
+        if "size" in pax:
+            size = int(pax["size"])
+            pos = data_off + size + (-size) % 512
+            if data_off + size > file_size:
+                raise ValueError(f"member {name!r}: its {size} bytes run past the end of the file")
+        pax, long_name = {}, None
+        yield name, typeflag, data_off, size
+
+
+def scan_shard(path: Path) -> list[_SampleRef]:
+    """Read a shard's tar headers (no data) and group its members into samples.
+
+    Args:
+        path: a ``.tar`` shard.
+
+    Returns:
+        The samples in tar order, each with its members' data offsets and sizes.
+
+    Raises:
+        RecordsError: unreadable or truncated tar, unsafe or pickle-type member, a key in two separate runs.
+    """
+    samples: list[_SampleRef] = []
+    seen: set[str] = set()
+    cur: str | None = None
+    members: list[_Member] = []
+    try:
+        with open(path, "rb") as fh:
+            for name, typeflag, offset, size in _tar_members(fh, path):
+                prefix, suffix = _check_name(path, name, typeflag)
+                if prefix != cur:
+                    if cur is not None:
+                        samples.append(_SampleRef(cur, tuple(members)))
+                    if prefix in seen:
+                        raise RecordsError(f"{path}: sample {prefix!r} appears twice (members not grouped)")
+                    seen.add(prefix)
+                    cur, members = prefix, []
+                members.append(_Member(suffix, offset, size))
+    except (OSError, ValueError, UnicodeDecodeError) as err:
+        raise RecordsError(f"{path}: not a readable tar shard: {err}") from err
+    if cur is not None:
+        samples.append(_SampleRef(cur, tuple(members)))
+    return samples
+
+
+_NPY_HEADERS: dict[bytes, tuple[tuple[int, ...], bool, np.dtype, int]] = {}
+
+
+def _npy_header(data: bytes | bytearray | memoryview) -> tuple[tuple[int, ...], bool, np.dtype, int]:
+    """(shape, fortran order, dtype, data offset) of a ``.npy`` buffer; parsed headers are cached by their bytes."""
+    mv = memoryview(data)
+    if len(mv) >= 10 and bytes(mv[:6]) == b"\x93NUMPY":
+        n = 10 + int.from_bytes(mv[8:10], "little") if mv[6] == 1 else 12 + int.from_bytes(mv[8:12], "little")
+        key = bytes(mv[:n])
+        hit = _NPY_HEADERS.get(key)
+        if hit is not None:
+            return hit
+    buf = io.BytesIO(mv)
+    version = np.lib.format.read_magic(buf)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(buf)
+    elif version in ((2, 0), (3, 0)):
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(buf)
+    else:  # pragma: no cover - numpy raises for unknown versions
+        raise ValueError(f"unsupported .npy version {version}")
+    out = (tuple(shape), bool(fortran), dtype, buf.tell())
+    if len(_NPY_HEADERS) > 4096:
+        _NPY_HEADERS.clear()
+    _NPY_HEADERS[bytes(mv[: out[3]])] = out
+    return out
+
+
+def decode_member(suffix: str, data: bytes | bytearray | memoryview, *, where: str = "") -> Any:
+    """Decode one member by its extension: ``.npy`` -> numpy array, ``.json`` -> object, ``.txt`` -> str.
+
+    ``.npy`` arrays share ``data``'s memory (writable when ``data`` is writable); object dtypes and pickles are
+    refused. Other extensions are returned as bytes.
+
+    Raises:
+        RecordsError: for a malformed ``.npy`` or ``.json`` or a pickle-type extension.
+    """
+    ext = suffix.rsplit(".", 1)[-1].lower()
+    if ext in PICKLE_EXTENSIONS:
+        raise RecordsError(f"{where}{suffix}: refusing a pickle-type member")
+    if ext == "npy":
+        try:
+            shape, fortran, dtype, offset = _npy_header(data)
+            if dtype.hasobject:
+                raise ValueError("object arrays need pickles, which records never load")
+            count = int(np.prod(shape, dtype=np.int64))
+            arr = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+        except ValueError as err:
+            raise RecordsError(f"{where}{suffix}: not a plain .npy array: {err}") from err
+        return arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
+    if ext == "json":
+        try:
+            return json.loads(bytes(data).decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise RecordsError(f"{where}{suffix}: not valid JSON: {err}") from err
+    if ext in ("txt", "text"):
+        return bytes(data).decode("utf-8")
+    return bytes(data)
+
+
+def _field(suffix: str) -> str:
+    return suffix.rsplit(".", 1)[0]
+
+
+def _to_torch(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(value)
+    return value
+
+
+class RecordsDataset(IterableDataset):
+    """Iterate over the samples of a records folder, split across DataLoader workers and DDP ranks.
+
+    Each sample is a dict: ``__key__`` (``<episode>/<frame:06d>``), ``__shard__`` (shard file name), ``__index__``
+    (its position ``g`` in the unshuffled order), ``meta`` (the ``meta.json`` object), and one entry per array
+    field (``points``, ``t.rgb``, ``k.depth``, ``action.position``, ...; see :mod:`dynarend_data.records.layout`)
+    as a numpy array or torch tensor.
+
+    Args:
+        records: a records folder (with ``index.json``).
+        shuffle: shuffle across shards (permuted blocks) and within them (permuted samples per block).
+        seed: seed of the shuffle.
+        epoch: epoch of the shuffle (see :meth:`set_epoch`).
+        block_size: samples per shuffle block: the memory held while shuffling (``block_size`` samples).
+        rank: DDP rank when ``torch.distributed`` is not initialised (default 0).
+        world_size: DDP world size when ``torch.distributed`` is not initialised (default 1).
+        skip: positions of the epoch order to drop first (resume after that many samples).
+        decode: ``"torch"`` (tensors) or ``"numpy"`` (arrays).
+        depth: ``"raw"`` (as stored: uint16 units or float16 metres) or ``"metres"`` (float32 metres, 0 = none).
+        fields: read only these array fields (``meta`` is always read); None reads every member.
+        verify: check each shard's size and sha256 against the index before first reading it.
+
+    Raises:
+        RecordsError: no or an invalid ``index.json``, a missing shard, bad arguments; during iteration a shard
+            whose sample count, size or sha256 differs from the index, or an unsafe member.
+    """
+
+    def __init__(
+        self,
+        records: str | Path,
+        *,
+        shuffle: bool = False,
+        seed: int = 0,
+        epoch: int = 0,
+        block_size: int = 16,
+        rank: int | None = None,
+        world_size: int | None = None,
+        skip: int = 0,
+        decode: Literal["torch", "numpy"] = "torch",
+        depth: Literal["raw", "metres"] = "raw",
+        fields: Collection[str] | None = None,
+        verify: bool = False,
+    ) -> None:
+        super().__init__()
+        self.root = Path(records)
+        try:
+            self.index = RecordsIndex.load(self.root / RecordsIndex.FILENAME)
+        except FormatError as err:
+            raise RecordsError(f"{self.root}: not a complete records folder: {err}") from err
+        for s in self.index.shards:
+            if not (self.root / s.name).is_file():
+                raise RecordsError(f"{self.root / s.name}: shard listed in index.json is missing")
+        if block_size < 1:
+            raise RecordsError(f"block_size: expected a positive integer, found {block_size}")
+        if skip < 0:
+            raise RecordsError(f"skip: expected a sample count >= 0, found {skip}")
+        if decode not in ("torch", "numpy") or depth not in ("raw", "metres"):
+            raise RecordsError(f"decode/depth: expected 'torch'|'numpy' and 'raw'|'metres', found {decode!r}, "
+                               f"{depth!r}")
+        self.shuffle = shuffle
+        self.seed = int(seed)
+        self.epoch = int(epoch)
+        self.block_size = int(block_size)
+        self._rank = rank
+        self._world_size = world_size
+        self.skip = int(skip)
+        self.decode = decode
+        self.depth = depth
+        self.fields = None if fields is None else frozenset(fields)
+        self.verify = verify
+        counts = [s.samples for s in self.index.shards]
+        self._starts = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
+        self._refs: dict[int, list[_SampleRef]] = {}
+
+    # --------------------------------------------------------------------------------------------- the order
+    @property
+    def total_samples(self) -> int:
+        """Samples in the records (all shards)."""
+        return int(self._starts[-1])
+
+    def set_epoch(self, epoch: int) -> None:
+        """Set the epoch whose shuffled order the next iteration follows."""
+        self.epoch = int(epoch)
+
+    def rank_world(self) -> tuple[int, int]:
+        """The DDP (rank, world size): ``torch.distributed``'s when initialised, else the arguments."""
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            return torch.distributed.get_rank(), torch.distributed.get_world_size()
+        world = 1 if self._world_size is None else int(self._world_size)
+        rank = 0 if self._rank is None else int(self._rank)
+        if world < 1 or not 0 <= rank < world:
+            raise RecordsError(f"rank/world_size: expected 0 <= rank < world_size, found {rank} / {world}")
+        return rank, world
+
+    def epoch_order(self) -> np.ndarray:
+        """Return the epoch order: ``(total_samples,) int64`` unshuffled indices ``g``, before ``skip``."""
+        n = self.total_samples
+        if not self.shuffle:
+            return np.arange(n, dtype=np.int64)
+        B = self.block_size
+        n_blocks = -(-n // B)
+        rng = np.random.default_rng([self.seed, self.epoch])
+        parts = []
+        for b in rng.permutation(n_blocks):
+            idx = np.arange(b * B, min((b + 1) * B, n), dtype=np.int64)
+            parts.append(np.random.default_rng([self.seed, self.epoch, int(b)]).permutation(idx))
+        return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+
+    def _slot_positions(self, worker: int, num_workers: int) -> np.ndarray:
+        rank, world = self.rank_world()
+        order = self.epoch_order()[self.skip :]
+        mine = order[rank::world]
+        return mine[worker::num_workers]
+
+    def __len__(self) -> int:
+        """Samples this rank yields in an epoch (all its workers together)."""
+        rank, world = self.rank_world()
+        return len(range(rank, max(0, self.total_samples - self.skip), world))
+
+    # ------------------------------------------------------------------------------------------------ reading
+    def _shard_refs(self, s: int) -> list[_SampleRef]:
+        refs = self._refs.get(s)
+        if refs is None:
+            entry: ShardEntry = self.index.shards[s]
+            path = self.root / entry.name
+            if self.verify:
+                self._verify(path, entry)
+            refs = scan_shard(path)
+            if len(refs) != entry.samples:
+                raise RecordsError(f"{path}: holds {len(refs)} samples, index.json says {entry.samples}")
+            self._refs[s] = refs
+        return refs
+
+    @staticmethod
+    def _verify(path: Path, entry: ShardEntry) -> None:
+        size = path.stat().st_size
+        if size != entry.bytes:
+            raise RecordsError(f"{path}: {size} bytes, index.json says {entry.bytes}")
+        h = hashlib.sha256()
+        with open(path, "rb") as fh:
+            while chunk := fh.read(1 << 22):
+                h.update(chunk)
+        if h.hexdigest() != entry.sha256:
+            raise RecordsError(f"{path}: sha256 {h.hexdigest()} differs from index.json's {entry.sha256}")
+
+    def _locate(self, g: int) -> tuple[int, int]:
+        s = int(np.searchsorted(self._starts, g, side="right")) - 1
+        return s, int(g - self._starts[s])
+
+    def _read(self, files: OrderedDict[int, Any], s: int, j: int, g: int) -> dict[str, Any]:
+        ref = self._shard_refs(s)[j]
+        fh = files.get(s)
+        if fh is None:
+            fh = open(self.root / self.index.shards[s].name, "rb", buffering=0)  # noqa: SIM115 - closed by the LRU
+            files[s] = fh
+            while len(files) > _OPEN_FILES:
+                files.popitem(last=False)[1].close()
+        else:
+            files.move_to_end(s)
+        name = self.index.shards[s].name
+        where = f"{self.root / name}: {ref.prefix}."
+        sample: dict[str, Any] = {"__shard__": name, "__index__": g}
+        wanted = [m for m in ref.members
+                  if self.fields is None or _field(m.suffix) == "meta" or _field(m.suffix) in self.fields]
+        if not wanted:
+            pass
+        elif len(wanted) == len(ref.members):  # the whole sample: one read, members are slices of one buffer
+            start = ref.members[0].offset
+            end = ref.members[-1].offset + ref.members[-1].size
+            fh.seek(start)
+            view = np.empty(end - start, np.uint8).data  # not zero-filled (unlike a bytearray): read straight into it
+            if fh.readinto(view) != len(view):
+                raise RecordsError(f"{where}: truncated sample")
+            for m in wanted:
+                rel = m.offset - start
+                sample[_field(m.suffix)] = decode_member(m.suffix, view[rel : rel + m.size], where=where)
+        else:
+            for m in wanted:
+                fh.seek(m.offset)
+                one = np.empty(m.size, np.uint8).data
+                if fh.readinto(one) != m.size:
+                    raise RecordsError(f"{where}{m.suffix}: truncated member")
+                sample[_field(m.suffix)] = decode_member(m.suffix, one, where=where)
+        meta = sample.get("meta")
+        if isinstance(meta, dict) and isinstance(meta.get("key"), str):
+            sample["__key__"] = meta["key"]
+        else:
+            try:
+                ep, frame = decode_prefix(ref.prefix)
+                sample["__key__"] = f"{ep}/{frame:06d}"
+            except ValueError:
+                sample["__key__"] = ref.prefix
+        if self.depth == "metres" and isinstance(meta, dict):
+            scale = float(meta.get("depth_scale", 1.0))
+            for f in ("t.depth", "k.depth"):
+                d = sample.get(f)
+                if isinstance(d, np.ndarray):
+                    sample[f] = d.astype(np.float32) * np.float32(scale) if d.dtype == np.uint16 else \
+                        d.astype(np.float32)
+        if self.decode == "torch":
+            sample = {k: _to_torch(v) for k, v in sample.items()}
+        return sample
+
+    def iter_positions(self, positions: Sequence[int] | np.ndarray) -> Iterator[dict[str, Any]]:
+        """Yield the samples at unshuffled indices ``positions``, in that order (read in file order per block)."""
+        files: OrderedDict[int, Any] = OrderedDict()
+        try:
+            pos = np.asarray(positions, dtype=np.int64)
+            chunk = max(1, self.block_size)
+            for a in range(0, len(pos), chunk):
+                block = pos[a : a + chunk]
+                located = [self._locate(int(g)) for g in block]
+                got: dict[int, dict[str, Any]] = {}
+                for k in sorted(range(len(block)), key=lambda k: located[k]):
+                    s, j = located[k]
+                    got[k] = self._read(files, s, j, int(block[k]))
+                for k in range(len(block)):
+                    yield got.pop(k)
+        finally:
+            for fh in files.values():
+                fh.close()
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        """Yield this (rank, worker)'s samples of the current epoch, after ``skip``."""
+        info = torch.utils.data.get_worker_info()
+        worker, num_workers = (0, 1) if info is None else (info.id, info.num_workers)
+        yield from self.iter_positions(self._slot_positions(worker, num_workers))
