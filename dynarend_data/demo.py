@@ -39,7 +39,7 @@ def run_demo(out: Path, *, overwrite: bool = False, log: Callable[[str], None] =
     report = DemoReport(out=out)
     cfg = SynthConfig(seed=0, duration_s=10.0, width=320, height=240, num_cameras=2, wrist_camera=True)
 
-    steps = 5
+    steps = 7
     log(f"[1/{steps}] synth: a 10 s pick-and-place, 2 fixed cameras + 1 wrist camera, 320x240 @ 30 Hz, "
         f"as a ROS2 mcap bag")
     synth = synthesize([cfg], out / "recordings", "ros2-mcap")
@@ -79,7 +79,28 @@ def run_demo(out: Path, *, overwrite: bool = False, log: Callable[[str], None] =
     report.outputs += [("augment (clouds, warps, masks)", out / "dataset" / "augment"),
                        ("augment contact sheets (PNG)", out / "contact")]
 
-    log(f"[5/{steps}] preview: every camera at each true keyframe (RGB and depth)")
+    log(f"[5/{steps}] records: WebDataset shards, one sample per 5th frame (points, target views at t and at the "
+        f"next keyframe incl. 2 warped views, action)")
+    from dynarend_data.records.config import RecordsConfig
+    from dynarend_data.records.writer import build_records
+
+    rec = build_records(RecordsConfig(frames="every:5", resolution=128, generated_views=2),
+                        out / "dataset", out / "records")
+    idx = rec.index
+    log(f"      {idx.total_samples} samples in {len(idx.shards)} shard(s), {idx.bytes_per_sample / 1e6:.2f} MB/sample")
+    report.outputs.append(("records (WebDataset shards)", out / "records"))
+
+    log(f"[6/{steps}] validate: the dataset and the records")
+    from dynarend_data.validate.run import validate
+
+    for path in (out / "dataset", out / "records"):
+        v = validate(path)
+        log(f"      {path.name}: {'sound' if v.ok else 'NOT sound'}: {len(v.errors)} error(s), "
+            f"{len(v.warnings)} warning(s)")
+        if not v.ok:
+            raise DynarendError(f"demo: validation of {path} failed:\n{v.to_text(infos=False)}")
+
+    log(f"[7/{steps}] preview: every camera at each true keyframe (RGB and depth)")
     episode = generate_episode(cfg)
     rows = []
     for ev in episode.meta.keyframe_events:

@@ -69,7 +69,7 @@ AUTO_RADIUS_SCALE = 0.9
 #: ``splat_radius="auto"``: k, the nearest neighbour (besides the point itself) whose distance sets the radius.
 AUTO_RADIUS_NEIGHBOURS = 8
 #: Discs within this many radii (or 1 % of the depth, if larger) behind the front one are the same surface.
-SURFACE_TOLERANCE_RADII = 2.5
+SURFACE_TOLERANCE_RADII = 4.0
 SURFACE_TOLERANCE_REL = 0.01
 #: The largest splat reach considered per chunk is this quantile of the pixels' radii (larger discs are clamped).
 _RADIUS_QUANTILE = 0.99
@@ -261,7 +261,7 @@ def render_points(
         device: ``"cpu"``, ``"cuda"`` (``"cuda:1"``, ...) or ``None``: CUDA when torch has it, else CPU.
         near: points at camera z-depth at or below this (metres) are not rendered.
         depth_tolerance: when splatting, how far (metres) behind the front disc a covering disc is still the same
-            surface; ``None``: ``max(2.5 r, 0.01 z)`` with ``r`` the front disc's radius and ``z`` its depth.
+            surface; ``None``: ``max(4 r, 0.01 z)`` with ``r`` the front disc's radius and ``z`` its depth.
         max_radius_px: largest splat radius in pixels (discs of points very close to the camera are clamped).
         trim_boundary: when splatting, drop rendered pixels that have an unrendered 4-neighbour in the image (the
             outline against empty background is uncertain by about half a point spacing). No effect without
