@@ -2,10 +2,11 @@
 
 The target pose lies on the sphere through the base camera around an orbit centre (the workspace centre or the
 fused cloud's robust centroid), at a random offset of up to ``max_angle_deg`` in azimuth (about the world z axis
-through the centre) and in elevation (towards or away from the pole; the target's elevation is clamped to
-``+-ELEVATION_LIMIT_DEG`` so it never reaches the pole). The F poses go from the base pose (pose 0 is the base
-camera's pose, bit for bit) to the target along the great circle (the slerp of the offset rotation): evenly spaced,
-all at the base camera's distance from the centre.
+through the centre) and in elevation (towards or away from the pole). The target's elevation is clamped to
+``+-ELEVATION_LIMIT_DEG``, or to the base's own elevation where that is steeper, so a trajectory never moves
+towards the pole past the limit and the recorded offsets stay within ``max_angle_deg``. The F poses go from the
+base pose (pose 0 is the base camera's pose, bit for bit) to the target along the great circle (the slerp of the
+offset rotation): evenly spaced, all at the base camera's distance from the centre.
 
 Orientation. Each pose looks at the centre the way the base camera does, with its horizon kept level:
 
@@ -194,7 +195,7 @@ def perturbed_trajectory(
 
     See the module docstring for the geometry. The azimuth offset and then the elevation offset are drawn
     uniformly from ``[-max_angle_deg, max_angle_deg]``; the target elevation is clamped to
-    ``+-ELEVATION_LIMIT_DEG`` (the recorded elevation offset is the clamped one).
+    ``+-ELEVATION_LIMIT_DEG`` (or the base's elevation, if steeper); the recorded elevation offset is the clamped one.
 
     Args:
         T_base_cam_base: ``(4, 4)`` pose of the base camera.
@@ -249,7 +250,7 @@ def perturbed_trajectory(
     d_az = math.radians(float(rng.uniform(-max_angle_deg, max_angle_deg)))
     d_el = math.radians(float(rng.uniform(-max_angle_deg, max_angle_deg)))
     lim = math.radians(ELEVATION_LIMIT_DEG)
-    el1 = min(lim, max(-lim, el0 + d_el))
+    el1 = min(max(lim, el0), max(min(-lim, el0), el0 + d_el))  # never further poleward than the limit or the base
     az1 = az0 + d_az
     n1 = np.array([math.cos(el1) * math.cos(az1), math.cos(el1) * math.sin(az1), math.sin(el1)])
 
@@ -257,10 +258,7 @@ def perturbed_trajectory(
     ts = np.linspace(0.0, 1.0, int(frames))
     axis = np.cross(n, n1)
     sweep = math.atan2(float(np.linalg.norm(axis)), float(np.dot(n, n1)))
-    if sweep < 1e-12:
-        rots = np.broadcast_to(np.eye(3), (len(ts), 3, 3))
-    else:
-        rots = axis_angle_to_matrix(axis, ts * sweep)
+    rots = np.broadcast_to(np.eye(3), (len(ts), 3, 3)) if sweep < 1e-12 else axis_angle_to_matrix(axis, ts * sweep)
     dirs = rots @ n  # (F, 3) unit directions from the centre
     positions = c + radius * dirs
 

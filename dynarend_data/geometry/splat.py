@@ -12,9 +12,10 @@ Everything is batched over the F poses and written in torch, so the same code ru
 With ``splat_radius=0`` each pixel keeps its nearest point: its depth (float32 bits, which order like integers for
 positive floats) and its index are packed into one int64 key ``depth_bits << 32 | index`` and
 ``scatter_reduce(amin)`` keeps the smallest (the 64-bit atomicMin of RVT-2). That is the whole render, and the
-same rule as open3d's ``PointCloud.project_to_rgbd_image``. When splatting, each pixel instead keeps, among its
-points on the front surface (within the same-surface depth tolerance of its nearest point), the one projecting
-closest to the pixel centre (a second packed-key ``amin`` on the squared distance): the best colour sample.
+same rule as open3d's ``PointCloud.project_to_rgbd_image`` (the benchmark checks they agree). When splatting, the
+key is ``layer << 52 | distance^2 << 32 | index`` instead, ``layer`` a log-spaced depth layer 1 % thick: each pixel
+keeps, of its points in the nearest layer, the one projecting closest to the pixel centre (the best colour sample
+of the front surface, not a random one).
 
 **Pass 2, footprint splatting** (``splat_radius > 0`` or ``"auto"``). Each pixel's point is a disc of world radius
 ``r`` facing the camera; it covers the pixel centres within ``r * f / z`` pixels of its exact projection, so a cloud
@@ -29,9 +30,10 @@ seen closer than it was captured has no holes. Per pixel, over the discs coverin
   colour smeared from a far disc when a closer sample exists).
 
 Pass 2 works on the image grid (the pixels' pass-1 points and their 8-neighbourhoods up to the largest reach), so
-its cost does not grow with the number of points. Finally, with splatting, a rendered pixel with an unrendered
-4-neighbour is dropped (``trim_boundary``): where a surface ends against empty background its outline is only known
-to about half a point spacing, and a wrong pixel there costs far more than a missing one.
+its cost does not grow with the number of points. Finally, with splatting, the near side of every occluding outline
+is dropped (``trim_boundary``): a rendered pixel with a 4-neighbour that is unrendered or on a farther surface. An
+outline is only known to about half a point spacing (a point inside a pixel whose centre ray misses the surface), and
+a wrong pixel there (foreground colour on the background) costs far more than a missing one.
 
 ``splat_radius="auto"`` gives each point a radius from the cloud's local spacing (:func:`point_radii`):
 ``AUTO_RADIUS_SCALE`` times the distance to its ``AUTO_RADIUS_NEIGHBOURS``-th nearest neighbour. On a square grid
@@ -76,7 +78,7 @@ _RADIUS_QUANTILE = 0.99
 
 _EMPTY_KEY = (1 << 63) - 1  # int64 max: no point in this pixel
 _INDEX_MASK = (1 << 32) - 1
-_CHUNK_PIXELS = {"cpu": 1 << 19, "cuda": 1 << 23}  # pixels of the poses rendered together
+_CHUNK_PIXELS = {"cpu": 1 << 17, "cuda": 1 << 23}  # pixels of the poses rendered together
 _CHUNK_POINTS = {"cpu": 1 << 23, "cuda": 1 << 27}  # point projections of the poses rendered together
 
 
@@ -134,7 +136,11 @@ def _check_points(points: Any, colors: Any) -> tuple[np.ndarray, np.ndarray]:
     """Return ``(points (N, 3) float32, colors (N, 3) uint8)`` or raise AugmentError naming the problem."""
     p = np.asarray(_host(points))
     c = np.asarray(_host(colors))
-    if p.ndim != 2 or p.shape[1] != 3 or not (np.issubdtype(p.dtype, np.floating) or np.issubdtype(p.dtype, np.integer)):
+    if (
+        p.ndim != 2
+        or p.shape[1] != 3
+        or not (np.issubdtype(p.dtype, np.floating) or np.issubdtype(p.dtype, np.integer))
+    ):
         raise AugmentError(f"points: expected a numeric array of shape (N, 3), found {p.dtype} {p.shape}")
     if c.shape != p.shape:
         raise AugmentError(f"colors: expected shape {p.shape} (one RGB per point), found {c.shape}")
@@ -217,7 +223,9 @@ def _resolve_radii(splat_radius: Any, points: np.ndarray) -> np.ndarray | float:
     try:
         r = np.asarray(_host(splat_radius), dtype=np.float64)
     except (TypeError, ValueError) as err:
-        raise AugmentError(f"splat_radius: expected 'auto', a radius in metres or (N,) radii, found {splat_radius!r}") from err
+        raise AugmentError(
+            f"splat_radius: expected 'auto', a radius in metres or (N,) radii, found {splat_radius!r}"
+        ) from err
     if r.ndim == 0:
         if not math.isfinite(float(r)) or float(r) < 0:
             raise AugmentError(f"splat_radius: expected a finite radius >= 0 metres, found {float(r)!r}")
@@ -263,9 +271,10 @@ def render_points(
         depth_tolerance: when splatting, how far (metres) behind the front disc a covering disc is still the same
             surface; ``None``: ``max(4 r, 0.01 z)`` with ``r`` the front disc's radius and ``z`` its depth.
         max_radius_px: largest splat radius in pixels (discs of points very close to the camera are clamped).
-        trim_boundary: when splatting, drop rendered pixels that have an unrendered 4-neighbour in the image (the
-            outline against empty background is uncertain by about half a point spacing). No effect without
-            splatting.
+        trim_boundary: when splatting, drop the near side of occluding outlines: rendered pixels with a 4-neighbour
+            (in the image) that is unrendered or on a farther surface (beyond the same-surface tolerance). An outline
+            is only known to about half a point spacing, and a wrong pixel there costs more than a missing one. No
+            effect without splatting.
         edge_filter: if set, also drop rendered pixels whose 3x3 rendered neighbourhood spans more than this
             fraction of their depth (GEN3C's flying-pixel test, on the output: both sides of every silhouette).
 
@@ -289,7 +298,9 @@ def render_points(
         if not (math.isfinite(value) and (value >= 0 if low_ok else value > 0)):
             raise AugmentError(f"{name}: expected a finite number {'>=' if low_ok else '>'} 0, found {value!r}")
     if depth_tolerance is not None and not (math.isfinite(depth_tolerance) and depth_tolerance >= 0):
-        raise AugmentError(f"depth_tolerance: expected a finite distance >= 0 metres or None, found {depth_tolerance!r}")
+        raise AugmentError(
+            f"depth_tolerance: expected a finite distance >= 0 metres or None, found {depth_tolerance!r}"
+        )
     if edge_filter is not None and not (math.isfinite(edge_filter) and edge_filter > 0):
         raise AugmentError(f"edge_filter: expected a fraction > 0 or None, found {edge_filter!r}")
     pts, cols = _check_points(points, colors)
@@ -304,20 +315,22 @@ def render_points(
         if isinstance(radii, np.ndarray):
             radii = radii[finite]
     N = pts.shape[0]
-    rgb = torch.zeros((F, H, W, 3), dtype=torch.uint8, device=dev)
+    rgba = torch.zeros((F, H, W), dtype=torch.int32, device=dev)
     depth = torch.zeros((F, H, W), dtype=torch.float32, device=dev)
     mask = torch.zeros((F, H, W), dtype=torch.bool, device=dev)
     splat = isinstance(radii, np.ndarray) or radii > 0
     if N > 0:
         PT = torch.from_numpy(np.ascontiguousarray(pts.T)).to(dev)
-        C = torch.from_numpy(cols).to(dev)
+        # Colours packed as one int32 per point (RGB + a pad byte): one gather per pixel.
+        C = torch.from_numpy(np.pad(cols, ((0, 0), (0, 1))).view(np.int32)[:, 0].copy()).to(dev)
         r_pts = (
             torch.from_numpy(radii).to(dev)
             if isinstance(radii, np.ndarray)
             else torch.full((N,), float(radii), device=dev)
         )
-        # Pixel-from-base projection per pose, with the +0.5 of pixel rounding folded into the principal point.
-        Kh = np.array([[intrinsics.fx, 0.0, intrinsics.cx + 0.5], [0.0, intrinsics.fy, intrinsics.cy + 0.5], [0, 0, 1]])
+        # Pixel-from-base projection per pose; the principal point carries +0.5 (rounding to the nearest pixel
+        # centre is a floor) and +1 (the one-pixel border of pass 1).
+        Kh = np.array([[intrinsics.fx, 0.0, intrinsics.cx + 1.5], [0.0, intrinsics.fy, intrinsics.cy + 1.5], [0, 0, 1]])
         R_cb = np.swapaxes(T[:, :3, :3], 1, 2)
         t_cb = -(R_cb @ T[:, :3, 3:])
         A = torch.from_numpy(Kh @ R_cb).to(dev, torch.float32)
@@ -327,81 +340,93 @@ def render_points(
         chunk = max(1, min(F, _CHUNK_PIXELS[kind] // (H * W), _CHUNK_POINTS[kind] // N))
         for f0 in range(0, F, chunk):
             f1 = min(F, f0 + chunk)
-            hit, idx, z, du, dv = _zbuffer(PT, A[f0:f1], b[f0:f1], ctx, r_pts if splat else None)
+            hit, idx, z, du, dv = _zbuffer(PT, A[f0:f1], b[f0:f1], ctx, centred=splat)
             if splat:
                 hit, idx, z = _splat(hit, idx, z, du, dv, r_pts[idx.clamp_min(0)], ctx)
                 if trim_boundary:
-                    hit = hit & ~_boundary(hit)
+                    if depth_tolerance is not None:
+                        tol = torch.full_like(z, depth_tolerance)
+                    else:
+                        tol = torch.maximum(
+                            SURFACE_TOLERANCE_RADII * r_pts[idx.clamp_min(0)], SURFACE_TOLERANCE_REL * z
+                        )
+                    hit = hit & ~_outline(hit, z, tol)
             if edge_filter is not None:
                 hit = hit & ~_depth_edges(z, hit, edge_filter)
-            rgb[f0:f1] = C[idx.clamp_min(0)] * hit[..., None]
+            rgba[f0:f1] = torch.where(hit, C[idx.clamp_min(0)], 0)
             depth[f0:f1] = torch.where(hit, z, torch.zeros((), device=dev))
             mask[f0:f1] = hit
-    return SplatResult(rgb.cpu().numpy(), depth.cpu().numpy(), mask.cpu().numpy())
+    rgb = np.ascontiguousarray(rgba.cpu().numpy().view(np.uint8).reshape(F, H, W, 4)[..., :3])
+    return SplatResult(rgb, depth.cpu().numpy(), mask.cpu().numpy())
 
 
 def _zbuffer(
-    PT: torch.Tensor, A: torch.Tensor, b: torch.Tensor, ctx: _Ctx, r_world: torch.Tensor | None
+    PT: torch.Tensor, A: torch.Tensor, b: torch.Tensor, ctx: _Ctx, *, centred: bool
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Pass 1 for a chunk of poses: one point per pixel.
 
-    Without ``r_world`` each pixel keeps its nearest point (a pure z-buffer). With it, each pixel keeps, among its
-    points within the same-surface tolerance of its nearest, the one projecting closest to the pixel centre.
+    Not ``centred``: each pixel keeps its nearest point (a pure z-buffer). ``centred``: each pixel keeps, among its
+    points in the nearest depth layer (log-spaced layers ``SURFACE_TOLERANCE_REL`` thick), the one projecting
+    closest to the pixel centre; the key packs layer (11 bits), squared distance (20 bits) and index (32 bits).
+
+    Points are scattered into images with a one-pixel border: a point outside the image is clamped into the border
+    (discarded with it), and a point at or before ``near`` gets the largest key (depth +inf, or the last layer), so
+    no per-point validity mask is needed.
 
     Args:
         PT: ``(3, N) float32`` points, transposed.
-        A: ``(Fc, 3, 3)`` ``K' @ R_cam_base`` per pose (``K'`` with ``c + 0.5``).
+        A: ``(Fc, 3, 3)`` ``K' @ R_cam_base`` per pose (``K'`` with principal point ``c + 1.5``: rounding and border).
         b: ``(Fc, 3, 1)`` ``K' @ t_cam_base`` per pose.
         ctx: the render's constants.
-        r_world: ``(N,)`` point radii in metres, or None for the pure z-buffer.
+        centred: pick the most central point of the front layer instead of the nearest point.
 
     Returns:
         ``(hit, idx, z, du, dv)``, each ``(Fc, H, W)``: whether a point landed in the pixel, its index (-1 for
         none), its z-depth (0 for none), and the offset of its exact projection from the pixel centre in pixels
-        (``[-0.5, 0.5)``; zeros without ``r_world``).
+        (``[-0.5, 0.5)``; zeros when not ``centred``).
     """
     import torch
 
     H, W = ctx.K.height, ctx.K.width
+    Hp, Wp = H + 2, W + 2
     Fc, N = A.shape[0], PT.shape[1]
     dev = PT.device
-    spare = Fc * H * W  # invalid points are scattered into this extra slot
-    h = torch.baddbmm(b, A, PT.expand(Fc, 3, N))  # (Fc, 3, N): (u + 0.5) z, (v + 0.5) z, z
+    h = torch.baddbmm(b, A, PT.expand(Fc, 3, N))  # (Fc, 3, N): (u + 1.5) z, (v + 1.5) z, z
     z = h[:, 2]
-    inv_z = z.reciprocal()
-    uf = h[:, 0] * inv_z  # u + 0.5: the pixel column is floor(uf)
-    vf = h[:, 1] * inv_z
-    valid = (z > ctx.near) & (uf >= 0) & (uf < W) & (vf >= 0) & (vf < H)
+    inv_z = z.clamp(min=ctx.near).reciprocal_()
+    uf = (h[:, 0] * inv_z).clamp_(0.0, float(Wp - 1))  # u + 1.5: the bordered column is floor(uf)
+    vf = (h[:, 1] * inv_z).clamp_(0.0, float(Hp - 1))
     ui = uf.floor()
     vi = vf.floor()
-    frame = torch.arange(0, spare, H * W, device=dev, dtype=torch.int64)[:, None]
-    pix = torch.where(valid, torch.addcmul(ui, vi, torch.full((), float(W), device=dev)).long() + frame, spare)
+    pix = torch.addcmul(ui, vi, torch.full((), float(Wp), device=dev)).long()
+    pix += torch.arange(0, Fc * Hp * Wp, Hp * Wp, device=dev, dtype=torch.int64)[:, None]
     point_index = torch.arange(N, device=dev, dtype=torch.int64)
-    if r_world is None:
-        key = (z.view(torch.int32).long() << 32) | point_index
+    front = z > ctx.near
+    if not centred:
+        zk = torch.where(front, z, torch.full((), math.inf, device=dev))
+        key = torch.add(point_index, zk.view(torch.int32), alpha=1 << 32)  # depth bits << 32 | index
+        limit = int(np.array(np.inf, np.float32).view(np.int32)) << 32  # keys from here on: nothing in front
     else:
-        z_min = torch.full((spare + 1,), math.inf, device=dev)
-        z_min.scatter_reduce_(0, pix.view(-1), z.reshape(-1), reduce="amin", include_self=True)
-        z_pix = z_min[pix]
-        tol = torch.maximum(SURFACE_TOLERANCE_RADII * r_world, SURFACE_TOLERANCE_REL * z_pix)
-        if ctx.depth_tolerance is not None:
-            tol = torch.full_like(z_pix, ctx.depth_tolerance)
-        pix = torch.where(z <= z_pix + tol, pix, spare)
-        d2 = (uf - ui - 0.5).square_() + (vf - vi - 0.5).square_()  # < 0.5: fits in 30 bits once scaled
-        key = ((d2 * float(1 << 30)).long() << 32) | point_index
-    buf = torch.full((spare + 1,), _EMPTY_KEY, dtype=torch.int64, device=dev)
+        # Depth layers 1 % thick (log-spaced) first, then the squared distance to the pixel centre, then the index.
+        last = float((1 << 11) - 1)
+        layer = z.clamp(min=ctx.near).div_(ctx.near).log_().mul_(1.0 / math.log1p(SURFACE_TOLERANCE_REL))
+        layer = torch.where(front, layer.clamp_(max=last - 1.0), last).long()
+        d2 = (uf - ui - 0.5).square_().add_((vf - vi - 0.5).square_())  # < 0.5
+        key = torch.add(point_index, (d2 * float(1 << 21)).long(), alpha=1 << 32).add_(layer, alpha=1 << 52)
+        limit = ((1 << 11) - 1) << 52
+    buf = torch.full((Fc * Hp * Wp,), _EMPTY_KEY, dtype=torch.int64, device=dev)
     buf.scatter_reduce_(0, pix.view(-1), key.view(-1), reduce="amin", include_self=True)
-    buf = buf[:-1].view(Fc, H, W)
-    hit = buf != _EMPTY_KEY
+    buf = buf.view(Fc, Hp, Wp)[:, 1:-1, 1:-1]
+    hit = buf < limit
     idx = torch.where(hit, buf & _INDEX_MASK, -1)
     zero = torch.zeros((), device=dev)
-    if r_world is None:
+    if not centred:
         zbuf = torch.where(hit, (buf >> 32).int().view(torch.float32), zero)
         return hit, idx, zbuf, torch.zeros_like(zbuf), torch.zeros_like(zbuf)
-    flat = (frame.view(Fc, 1, 1) // (H * W) * N + idx.clamp_min(0)).view(-1)
+    flat = (torch.arange(Fc, device=dev, dtype=torch.int64).view(Fc, 1, 1) * N + idx.clamp_min(0)).view(-1)
     zbuf = torch.where(hit, z.reshape(-1)[flat].view(Fc, H, W), zero)
-    cols = torch.arange(W, device=dev, dtype=torch.float32) + 0.5
-    rows = torch.arange(H, device=dev, dtype=torch.float32)[:, None] + 0.5
+    cols = torch.arange(W, device=dev, dtype=torch.float32) + 1.5
+    rows = torch.arange(H, device=dev, dtype=torch.float32)[:, None] + 1.5
     du = torch.where(hit, uf.reshape(-1)[flat].view(Fc, H, W) - cols, zero)
     dv = torch.where(hit, vf.reshape(-1)[flat].view(Fc, H, W) - rows, zero)
     return hit, idx, zbuf, du, dv
@@ -431,10 +456,10 @@ def _splat(
         ``(hit, idx, z)`` after splatting.
     """
     import torch
-    import torch.nn.functional as F_nn
+    import torch.nn.functional as tnf
 
     dev = z.device
-    Fc, H, W = z.shape
+    H, W = z.shape[1:]
     if not bool(hit.any()):
         return hit, idx, z
     inf = torch.full((), math.inf, device=dev)
@@ -444,9 +469,16 @@ def _splat(
     r_px = torch.where(hit, r_world * f / torch.where(hit, z, one), -1.0)
     # The largest reach considered: a high quantile of the radii, so that a few isolated points with huge radii
     # do not make every pixel look far (their discs are clamped to it), and at most max_radius_px.
-    r_hit = r_px[hit]
-    q = max(1, math.ceil(_RADIUS_QUANTILE * r_hit.numel()))
-    r_cap = min(float(torch.kthvalue(r_hit, q).values), ctx.max_radius_px)
+    # Per pose, so that a pose renders the same alone or in a batch.
+    caps = []
+    for fi in range(hit.shape[0]):
+        r_hit = r_px[fi][hit[fi]]
+        if r_hit.numel() == 0:
+            caps.append(0.0)
+            continue
+        q = max(1, math.ceil(_RADIUS_QUANTILE * r_hit.numel()))
+        caps.append(min(float(torch.kthvalue(r_hit, q).values), ctx.max_radius_px))
+    r_cap = max(caps)
     # A disc at offset d (|d_x|, |d_y| <= 0.5) from its pixel centre reaches the neighbour at offset o when
     # |o - d| <= r: possible for (|o_x| - 0.5)^2 + (|o_y| - 0.5)^2 <= r^2.
     K = math.floor(r_cap + 0.5) if r_cap > 0 else 0
@@ -458,16 +490,17 @@ def _splat(
     ]
     if not offsets:
         return hit, idx, z
-    r_px = r_px.clamp_(max=r_cap)
+    cap = torch.tensor(caps, device=dev, dtype=torch.float32).view(-1, 1, 1)
+    r_px = torch.minimum(r_px, cap)
     zi = torch.where(hit, z, inf)
     rw = torch.where(hit, r_world, zero)
     pad = (K, K, K, K)
-    zp = F_nn.pad(zi, pad, value=math.inf)
-    dup = F_nn.pad(du, pad)
-    dvp = F_nn.pad(dv, pad)
-    r2p = F_nn.pad(r_px * r_px.abs(), pad, value=-1.0)  # signed square: -1 where there is no point
-    rwp = F_nn.pad(rw, pad)
-    idxp = F_nn.pad(idx, pad, value=-1)
+    zp = tnf.pad(zi, pad, value=math.inf)
+    dup = tnf.pad(du, pad)
+    dvp = tnf.pad(dv, pad)
+    r2p = tnf.pad(r_px * r_px.abs(), pad, value=-1.0)  # signed square: -1 where there is no point
+    rwp = tnf.pad(rw, pad)
+    idxp = tnf.pad(idx, pad, value=-1)
 
     def window(a: torch.Tensor, ox: int, oy: int) -> torch.Tensor:
         """The ``(Fc, H, W)`` view of padded ``a`` holding, at each pixel p, the value at p + (ox, oy)."""
@@ -476,16 +509,16 @@ def _splat(
     # 2a. The front surface: the nearest disc covering the pixel (a z-buffer over the footprints).
     z_front = zi.clone()
     r_front = rw.clone()
-    d2s = []
+    d2s, covers = [], []
     for ox, oy in offsets:
-        # Vector from p to the neighbour's point is (o + d); |o + d|^2 with d the neighbour's offset.
+        # The neighbour q = p + o has its point at q + d_q, so at p + (o + d_q).
         d2 = (window(dup, ox, oy) + ox).square_().add_((window(dvp, ox, oy) + oy).square_())
-        d2 = torch.where(d2 <= window(r2p, ox, oy), d2, inf)  # inf: does not cover p
+        cover = d2 <= window(r2p, ox, oy)
         d2s.append(d2)
-        cand = torch.where(d2 < inf, window(zp, ox, oy), inf)
-        closer = cand < z_front
-        z_front = torch.where(closer, cand, z_front)
-        r_front = torch.where(closer, window(rwp, ox, oy), r_front)
+        covers.append(cover)
+        cand = torch.where(cover, window(zp, ox, oy), inf)
+        r_front = torch.where(cand < z_front, window(rwp, ox, oy), r_front)
+        z_front = torch.minimum(z_front, cand)
     covered = z_front < inf
     if ctx.depth_tolerance is not None:
         z_lim = z_front + ctx.depth_tolerance
@@ -493,21 +526,23 @@ def _splat(
         z_lim = z_front + torch.maximum(SURFACE_TOLERANCE_RADII * r_front, SURFACE_TOLERANCE_REL * z_front)
     # 2b. Closing: take the front surface where the pixel's own point is on it, or where every neighbour within
     # the front disc's reach is covered by it or by something nearer (outside the image counts as covered).
-    reach = torch.where(covered, r_front * f / torch.where(covered, z_front, one), zero).clamp_(max=r_cap) + 0.5
+    reach = torch.minimum(torch.where(covered, r_front * f / torch.where(covered, z_front, one), zero), cap) + 0.5
     reach2 = reach.square_()
-    zfp = F_nn.pad(z_front, pad, value=-math.inf)
+    beyond = {n: reach2 < n for n in sorted({ox * ox + oy * oy for ox, oy in offsets})}
+    zfp = tnf.pad(z_front, pad, value=-math.inf)
     take_front = covered.clone()
     for ox, oy in offsets:
-        take_front &= (window(zfp, ox, oy) <= z_lim) | (reach2 < float(ox * ox + oy * oy))
-    take_front |= zi <= z_lim
+        take_front &= (window(zfp, ox, oy) <= z_lim) | beyond[ox * ox + oy * oy]
+    own_front = zi <= z_lim
+    take_front |= own_front
     # 2c. The covering disc of the chosen layer (the front surface, or what lies behind it) closest to the centre.
-    ok = hit & ((zi <= z_lim) == take_front)
+    ok = hit & (own_front == take_front)
     best_d2 = torch.where(ok, du * du + dv * dv, inf)
     best_idx = torch.where(ok, idx, -1)
     best_z = torch.where(ok, zi, inf)
-    for (ox, oy), d2 in zip(offsets, d2s):
+    for (ox, oy), d2, cover in zip(offsets, d2s, covers):
         zs = window(zp, ox, oy)
-        better = (d2 < best_d2) & ((zs <= z_lim) == take_front)
+        better = cover & (d2 < best_d2) & ((zs <= z_lim) == take_front)
         best_d2 = torch.where(better, d2, best_d2)
         best_idx = torch.where(better, window(idxp, ox, oy), best_idx)
         best_z = torch.where(better, zs, best_z)
@@ -515,21 +550,30 @@ def _splat(
     return out, best_idx, torch.where(out, best_z, zero)
 
 
-def _boundary(mask: torch.Tensor) -> torch.Tensor:
-    """Return ``(Fc, H, W) bool``: pixels of ``mask`` with a 4-neighbour outside it (outside the image is inside)."""
-    import torch.nn.functional as F_nn
-
-    H, W = mask.shape[1:]
-    mp = F_nn.pad(mask, (1, 1, 1, 1), value=True)
-    inner = mp[:, 0:H, 1 : W + 1] & mp[:, 2 : H + 2, 1 : W + 1] & mp[:, 1 : H + 1, 0:W] & mp[:, 1 : H + 1, 2 : W + 2]
-    return mask & ~inner
-
-
 def _depth_edges(z: torch.Tensor, mask: torch.Tensor, threshold: float) -> torch.Tensor:
     """Return ``(Fc, H, W) bool``: rendered pixels whose 3x3 rendered neighbours span more than ``threshold * z``."""
     import torch
-    import torch.nn.functional as F_nn
+    import torch.nn.functional as tnf
 
-    hi = F_nn.max_pool2d(torch.where(mask, z, torch.zeros((), device=z.device))[:, None], 3, 1, 1)[:, 0]
-    lo = -F_nn.max_pool2d(torch.where(mask, -z, torch.full((), -math.inf, device=z.device))[:, None], 3, 1, 1)[:, 0]
+    hi = tnf.max_pool2d(torch.where(mask, z, torch.zeros((), device=z.device))[:, None], 3, 1, 1)[:, 0]
+    lo = -tnf.max_pool2d(torch.where(mask, -z, torch.full((), -math.inf, device=z.device))[:, None], 3, 1, 1)[:, 0]
     return mask & ((hi - lo) > threshold * z)
+
+
+def _outline(mask: torch.Tensor, z: torch.Tensor, tol: torch.Tensor) -> torch.Tensor:
+    """Return ``(Fc, H, W) bool``: the near side of occluding outlines.
+
+    A rendered pixel is on it when a 4-neighbour inside the image is unrendered or farther than ``z + tol`` (on
+    another, farther surface).
+    """
+    import torch.nn.functional as tnf
+
+    H, W = mask.shape[1:]
+    empty = tnf.pad(~mask, (1, 1, 1, 1), value=False)  # outside the image: not an outline
+    zp = tnf.pad(z, (1, 1, 1, 1), value=0.0)
+    lim = z + tol
+    out = mask.new_zeros(mask.shape)
+    for oy, ox in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        rows, cols = slice(1 + oy, 1 + oy + H), slice(1 + ox, 1 + ox + W)
+        out |= empty[:, rows, cols] | (zp[:, rows, cols] > lim)
+    return mask & out
