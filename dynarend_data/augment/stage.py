@@ -42,10 +42,13 @@ class AugmentConfig(Frozen):
     trajectories: int = Field(4, ge=1, le=1000, description="trajectories T per keyframe (paper: 4)")
     frames: int = Field(25, ge=2, le=1000, description="poses F per trajectory (paper: 25)")
     max_angle_deg: float = Field(30.0, gt=0.0, lt=90.0, description="largest azimuth/elevation offset (paper: 30)")
-    base_camera: str = Field("random", description="input camera each trajectory starts at, or 'random'")
+    base_camera: str = Field(
+        "random", description="input camera each trajectory starts at, or 'random' (among the fixed cameras)"
+    )
     center: Literal["workspace", "cloud"] = Field("cloud", description="orbit centre")
     resolution: int = Field(256, ge=16, le=4096, description="rendered views are resolution x resolution")
     splat_radius: float | Literal["auto"] = Field("auto", description="world-space splat radius (m) or 'auto'")
+    max_splat_px: float = Field(4.0, gt=0, le=16, description="largest splat radius in pixels")
     workspace: Workspace = Field(default_factory=Workspace)
     voxel_size: float | None = Field(0.005, gt=0, description="voxel size of the fused cloud (m); None = off")
     drop_flying: bool = Field(True, description="drop depth-edge flying pixels before fusion (GEN3C's test)")
@@ -182,7 +185,12 @@ def _augment_keyframe(
         outlier_removal=cfg.outlier_removal,
     )
     cloud.save_ply(cloud_path)
-    cameras = [c for c in reader.cameras if reader.manifest.cameras[c].depth_key is not None] or list(reader.cameras)
+    # Trajectories start at fixed cameras when there are any: a wrist camera sees the scene from centimetres, where
+    # a voxelised cloud is sparse (and its pose changes every frame); it can still be named with --base-camera.
+    cams = reader.manifest.cameras
+    with_depth = [c for c in reader.cameras if cams[c].depth_key is not None] or list(reader.cameras)
+    fixed = [c for c in with_depth if cams[c].T_base_cam is not None]
+    cameras = with_depth if cfg.base_camera != "random" or not fixed else fixed
     lo, hi = cfg.workspace.lower, cfg.workspace.upper
     center = orbit_center(cfg.center, points=cloud.points, bounds=np.stack([lo, hi]))
     for t in todo:
@@ -192,7 +200,7 @@ def _augment_keyframe(
         traj = perturbed_trajectory(reader.T_base_cam(base, k), center, rng=rng, max_angle_deg=cfg.max_angle_deg,
                                     frames=cfg.frames)
         res = render_points(cloud.points, cloud.colors, K_r, traj.poses, splat_radius=cfg.splat_radius,
-                            device=cfg.device)
+                            device=cfg.device, max_radius_px=cfg.max_splat_px)
         if not np.isfinite(res.depth).all():  # pragma: no cover - the renderer guarantees it
             raise AugmentError("the renderer produced non-finite depth")
         final = trajectory_dir(dataset, reader.id, k, t)
