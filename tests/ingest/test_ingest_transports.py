@@ -163,3 +163,17 @@ def test_pose_topic_and_bool_gripper_topic(tmp_path):
         assert min(np.abs(q - qt).max(), np.abs(q + qt).max()) < 1e-9
         assert bool(st["gripper_open"][i]) == bool(truth["gripper_open"])
     assert reader.manifest.cameras["front"].depth_key is None  # a camera without depth is fine
+
+
+def test_joint_velocities_by_finite_differences_when_absent(tmp_path):
+    ep = generate_episode(CFG)
+    msgs = [dataclasses.replace(m, fields={**m.fields, "velocity": np.zeros(0)}) if m.topic == "/joint_states" else m
+            for m in build_messages(ep)]
+    bag = write_ros1(ep, tmp_path / "novel.bag", messages=msgs)
+    report = run_ingest(IngestConfig(), [bag], tmp_path / "ds")
+    reader = EpisodeReader(tmp_path / "ds" / "episodes" / report.episodes[0].id)
+    st = reader.state()
+    err = [np.abs(st["joint_vel"][i] - ep.robot_state_at(int(st["t_ns"][i]))["joint_vel"]).max()
+           for i in range(reader.frame_count)]
+    # central differences of 50 Hz positions: exact on constant-speed stretches, off only at the 80 ms speed ramps
+    assert np.median(err) < 1e-6 and max(err) < 0.5, (np.median(err), max(err))
