@@ -5,7 +5,9 @@ camera-from-world ``inv(T_base_cam)`` as tensors), once per pose. Ours: ``render
 on the same inputs in the same run, as a pure z-buffer (``splat_radius=0``, the same task as open3d's) and with
 footprint splats (per-point radii computed once, as the augment stage can, and their cost printed apart). Output
 check: where both render, the fraction of pixels whose depths agree within 1 mm, and both renders' pixel counts.
-Run: .venv/bin/python benchmarks/bench_splat.py [--repeats N] [--points N] [--device cpu|cuda]
+On a shared CPU, torch's multi-threaded ops stall when another process holds a core (each op waits for its
+threads); ``--threads 1`` shows the single-thread figure, steadier under contention.
+Run: .venv/bin/python benchmarks/bench_splat.py [--repeats N] [--points N] [--device cpu|cuda] [--threads N]
 """
 
 from __future__ import annotations
@@ -77,7 +79,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--points", type=int, default=300_000)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads for ours (0: torch's default)")
     args = parser.parse_args()
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
 
     points, colors, K, poses = build_inputs(args.points)
     F = len(poses)

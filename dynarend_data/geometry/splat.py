@@ -13,9 +13,9 @@ With ``splat_radius=0`` each pixel keeps its nearest point: its depth (float32 b
 positive floats) and its index are packed into one int64 key ``depth_bits << 32 | index`` and
 ``scatter_reduce(amin)`` keeps the smallest (the 64-bit atomicMin of RVT-2). That is the whole render, and the
 same rule as open3d's ``PointCloud.project_to_rgbd_image`` (the benchmark checks they agree). When splatting, the
-key is ``layer << 52 | distance^2 << 32 | index`` instead, ``layer`` a log-spaced depth layer 1 % thick: each pixel
-keeps, of its points in the nearest layer, the one projecting closest to the pixel centre (the best colour sample
-of the front surface, not a random one).
+key is ``layer << 49 | distance^2 << 32 | index`` instead, ``layer`` the top bits of the float32 depth (log-spaced
+layers about 1 % thick): each pixel keeps, of its points in the nearest layer, the one projecting closest to the
+pixel centre (the best colour sample of the front surface, not a random one).
 
 **Pass 2, footprint splatting** (``splat_radius > 0`` or ``"auto"``). Each pixel's point is a disc of world radius
 ``r`` facing the camera; it covers the pixel centres within ``r * f / z`` pixels of its exact projection, so a cloud
@@ -23,17 +23,24 @@ seen closer than it was captured has no holes. Per pixel, over the discs coverin
 
 * the front surface depth ``z_front`` is the nearest covering disc's (a z-buffer over the footprints: background
   points never show through the gaps of a nearer surface);
-* closing, not dilation: a pixel whose own point is not on that front surface takes it only if every neighbour
-  within the front disc's reach is also covered by it (or by something nearer). Holes inside a surface are
-  filled; a silhouette does not grow by the splat radius over what lies behind it;
-* the pixel shows the covering disc of the chosen surface closest to its centre (nearest-point rendering, with no
-  colour smeared from a far disc when a closer sample exists).
+* a pixel whose own point is on that front surface (within the same-surface tolerance ``max(4 r, 1 % z)``) keeps
+  it;
+* any other covered pixel (a hole, or background showing through a gap) is closed, not dilated: it takes the front
+  surface only if every neighbour within the front disc's reach is covered by it (or by something nearer), so holes
+  inside a surface are filled while a silhouette does not grow by the splat radius over what lies behind it; it
+  then shows the covering disc of the chosen layer (the front surface, or else what lies behind it) whose centre is
+  closest to the pixel centre (nearest-point rendering: no colour smeared from a far disc);
+* with ``blend`` (default), a pixel on the front surface takes the Gaussian-weighted mean colour (sigma 0.5 px) of
+  the front-surface discs covering it: a soft z-buffer within the surface, never across a depth edge. Depth and
+  mask are those of the shown disc either way.
 
-Pass 2 works on the image grid (the pixels' pass-1 points and their 8-neighbourhoods up to the largest reach), so
-its cost does not grow with the number of points. Finally, with splatting, the near side of every occluding outline
-is dropped (``trim_boundary``): a rendered pixel with a 4-neighbour that is unrendered or on a farther surface. An
-outline is only known to about half a point spacing (a point inside a pixel whose centre ray misses the surface), and
-a wrong pixel there (foreground colour on the background) costs far more than a missing one.
+Pass 2 works on the image grid (the pixels' pass-1 points and their neighbourhoods up to the largest reach; the
+last step on the undecided pixels only), so its cost does not grow with the number of points. Finally, with
+splatting, the pixels either side of every outline are dropped (``trim_boundary``): a rendered pixel with a
+4-neighbour that is unrendered or on another surface. An outline is only known to about half a point spacing (a
+point inside a pixel whose centre ray misses the surface; a fused cloud has usually also lost the depth-edge pixels
+of its views to a flying-pixel filter), and a wrong pixel there (foreground colour on the background or the
+reverse) costs far more than a missing one.
 
 ``splat_radius="auto"`` gives each point a radius from the cloud's local spacing (:func:`point_radii`):
 ``AUTO_RADIUS_SCALE`` times the distance to its ``AUTO_RADIUS_NEIGHBOURS``-th nearest neighbour. On a square grid
@@ -47,6 +54,7 @@ The mask is True exactly where the output shows a point; ``rgb`` and ``depth`` a
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -74,7 +82,7 @@ AUTO_RADIUS_NEIGHBOURS = 8
 SURFACE_TOLERANCE_RADII = 4.0
 SURFACE_TOLERANCE_REL = 0.01
 #: The largest splat reach considered per chunk is this quantile of the pixels' radii (larger discs are clamped).
-_RADIUS_QUANTILE = 0.99
+_RADIUS_QUANTILE = 0.98
 
 _EMPTY_KEY = (1 << 63) - 1  # int64 max: no point in this pixel
 _INDEX_MASK = (1 << 32) - 1
@@ -105,6 +113,8 @@ class _Ctx:
     near: float
     depth_tolerance: float | None
     max_radius_px: float
+    blend: bool = True
+    blend_sigma_px: float = 0.5
 
 
 # ------------------------------------------------------------------------------------------------------ inputs
@@ -146,8 +156,8 @@ def _check_points(points: Any, colors: Any) -> tuple[np.ndarray, np.ndarray]:
         raise AugmentError(f"colors: expected shape {p.shape} (one RGB per point), found {c.shape}")
     if c.dtype != np.uint8:
         raise AugmentError(f"colors: expected uint8 RGB, found {c.dtype}")
-    if p.shape[0] >= _INDEX_MASK:
-        raise AugmentError(f"points: at most {_INDEX_MASK - 1} points can be rendered, found {p.shape[0]}")
+    if p.shape[0] >= 1 << 31:
+        raise AugmentError(f"points: at most {(1 << 31) - 1} points can be rendered at once, found {p.shape[0]}")
     return np.ascontiguousarray(p, dtype=np.float32), np.ascontiguousarray(c)
 
 
@@ -252,6 +262,7 @@ def render_points(
     depth_tolerance: float | None = None,
     max_radius_px: float = 8.0,
     trim_boundary: bool = True,
+    blend: bool = True,
     edge_filter: float | None = None,
 ) -> SplatResult:
     """Render a coloured point cloud into F poses with a z-buffer and (optionally) footprint splats.
@@ -271,10 +282,14 @@ def render_points(
         depth_tolerance: when splatting, how far (metres) behind the front disc a covering disc is still the same
             surface; ``None``: ``max(4 r, 0.01 z)`` with ``r`` the front disc's radius and ``z`` its depth.
         max_radius_px: largest splat radius in pixels (discs of points very close to the camera are clamped).
-        trim_boundary: when splatting, drop the near side of occluding outlines: rendered pixels with a 4-neighbour
-            (in the image) that is unrendered or on a farther surface (beyond the same-surface tolerance). An outline
-            is only known to about half a point spacing, and a wrong pixel there costs more than a missing one. No
-            effect without splatting.
+        trim_boundary: when splatting, drop the pixels either side of every outline: rendered pixels with a
+            4-neighbour (in the image) that is unrendered or on another surface (beyond the same-surface tolerance).
+            An outline is only known to about half a point spacing (and a fused cloud usually lost its depth-edge
+            pixels to a flying-pixel filter), and a wrong pixel there costs more than a missing one. No effect
+            without splatting.
+        blend: when splatting, colour each pixel with the Gaussian-weighted mean (sigma 0.5 px) of the colours of
+            the front-surface discs covering it, not only the nearest one's: interpolation between samples, never
+            across a depth edge (depth and mask are the same either way). About +1 dB PSNR on synthetic views.
         edge_filter: if set, also drop rendered pixels whose 3x3 rendered neighbourhood spans more than this
             fraction of their depth (GEN3C's flying-pixel test, on the output: both sides of every silhouette).
 
@@ -303,6 +318,8 @@ def render_points(
         )
     if edge_filter is not None and not (math.isfinite(edge_filter) and edge_filter > 0):
         raise AugmentError(f"edge_filter: expected a fraction > 0 or None, found {edge_filter!r}")
+    if sys.byteorder != "little":  # pragma: no cover - the int64 keys are assembled from int32 words
+        raise AugmentError("render_points: needs a little-endian machine")
     pts, cols = _check_points(points, colors)
     T = _check_poses(poses)
     radii = _resolve_radii(splat_radius, pts)
@@ -335,14 +352,17 @@ def render_points(
         t_cb = -(R_cb @ T[:, :3, 3:])
         A = torch.from_numpy(Kh @ R_cb).to(dev, torch.float32)
         b = torch.from_numpy(Kh @ t_cb).to(dev, torch.float32)
-        ctx = _Ctx(intrinsics, near, depth_tolerance, max_radius_px)
+        ctx = _Ctx(intrinsics, near, depth_tolerance, max_radius_px, blend)
         kind = "cuda" if dev.type == "cuda" else "cpu"
         chunk = max(1, min(F, _CHUNK_PIXELS[kind] // (H * W), _CHUNK_POINTS[kind] // N))
+        keys32 = torch.empty((chunk, N, 2), dtype=torch.int32, device=dev)
+        keys32[..., 0] = torch.arange(N, device=dev, dtype=torch.int32)
         for f0 in range(0, F, chunk):
             f1 = min(F, f0 + chunk)
-            hit, idx, z, du, dv = _zbuffer(PT, A[f0:f1], b[f0:f1], ctx, centred=splat)
+            hit, idx, z, du, dv = _zbuffer(PT, A[f0:f1], b[f0:f1], keys32, ctx, centred=splat)
+            blended = None
             if splat:
-                hit, idx, z = _splat(hit, idx, z, du, dv, r_pts[idx.clamp_min(0)], ctx)
+                hit, idx, z, blended = _splat(hit, idx, z, du, dv, r_pts[idx.clamp_min(0)], C, ctx)
                 if trim_boundary:
                     if depth_tolerance is not None:
                         tol = torch.full_like(z, depth_tolerance)
@@ -353,7 +373,7 @@ def render_points(
                     hit = hit & ~_outline(hit, z, tol)
             if edge_filter is not None:
                 hit = hit & ~_depth_edges(z, hit, edge_filter)
-            rgba[f0:f1] = torch.where(hit, C[idx.clamp_min(0)], 0)
+            rgba[f0:f1] = torch.where(hit, C[idx.clamp_min(0)] if blended is None else blended, 0)
             depth[f0:f1] = torch.where(hit, z, torch.zeros((), device=dev))
             mask[f0:f1] = hit
     rgb = np.ascontiguousarray(rgba.cpu().numpy().view(np.uint8).reshape(F, H, W, 4)[..., :3])
@@ -361,13 +381,14 @@ def render_points(
 
 
 def _zbuffer(
-    PT: torch.Tensor, A: torch.Tensor, b: torch.Tensor, ctx: _Ctx, *, centred: bool
+    PT: torch.Tensor, A: torch.Tensor, b: torch.Tensor, keys32: torch.Tensor, ctx: _Ctx, *, centred: bool
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Pass 1 for a chunk of poses: one point per pixel.
 
     Not ``centred``: each pixel keeps its nearest point (a pure z-buffer). ``centred``: each pixel keeps, among its
-    points in the nearest depth layer (log-spaced layers ``SURFACE_TOLERANCE_REL`` thick), the one projecting
-    closest to the pixel centre; the key packs layer (11 bits), squared distance (20 bits) and index (32 bits).
+    points in the nearest depth layer (the top 15 bits of the float32 depth: log-spaced layers 0.8-1.6 % of the
+    depth thick), the one projecting closest to the pixel centre; the key packs layer (14 bits), squared distance
+    (17 bits) and index (32 bits).
 
     Points are scattered into images with a one-pixel border: a point outside the image is clamped into the border
     (discarded with it), and a point at or before ``near`` gets the largest key (depth +inf, or the last layer), so
@@ -377,6 +398,7 @@ def _zbuffer(
         PT: ``(3, N) float32`` points, transposed.
         A: ``(Fc, 3, 3)`` ``K' @ R_cam_base`` per pose (``K'`` with principal point ``c + 1.5``: rounding and border).
         b: ``(Fc, 3, 1)`` ``K' @ t_cam_base`` per pose.
+        keys32: ``(>= Fc, N, 2) int32`` work space whose ``[..., 0]`` holds the point indices.
         ctx: the render's constants.
         centred: pick the most central point of the front layer instead of the nearest point.
 
@@ -398,22 +420,25 @@ def _zbuffer(
     vf = (h[:, 1] * inv_z).clamp_(0.0, float(Hp - 1))
     ui = uf.floor()
     vi = vf.floor()
-    pix = torch.addcmul(ui, vi, torch.full((), float(Wp), device=dev)).long()
-    pix += torch.arange(0, Fc * Hp * Wp, Hp * Wp, device=dev, dtype=torch.int64)[:, None]
-    point_index = torch.arange(N, device=dev, dtype=torch.int64)
+    frame = torch.arange(0, Fc * Hp * Wp, Hp * Wp, device=dev, dtype=torch.float32)[:, None]  # exact below 2**24
+    pix = torch.addcmul(ui, vi, torch.full((), float(Wp), device=dev)).add_(frame).long()
+    # The int64 keys are built in place as pairs of int32 words (little-endian: index low, key high); the index
+    # words were filled once per render.
+    keys = keys32[:Fc]
+    high = keys[..., 1]
     front = z > ctx.near
+    inf = torch.full((), math.inf, device=dev)
     if not centred:
-        zk = torch.where(front, z, torch.full((), math.inf, device=dev))
-        key = torch.add(point_index, zk.view(torch.int32), alpha=1 << 32)  # depth bits << 32 | index
+        torch.where(front, z, inf, out=high.view(torch.float32))  # depth bits << 32 | index
         limit = int(np.array(np.inf, np.float32).view(np.int32)) << 32  # keys from here on: nothing in front
     else:
-        # Depth layers 1 % thick (log-spaced) first, then the squared distance to the pixel centre, then the index.
-        last = float((1 << 11) - 1)
-        layer = z.clamp(min=ctx.near).div_(ctx.near).log_().mul_(1.0 / math.log1p(SURFACE_TOLERANCE_REL))
-        layer = torch.where(front, layer.clamp_(max=last - 1.0), last).long()
-        d2 = (uf - ui - 0.5).square_().add_((vf - vi - 0.5).square_())  # < 0.5
-        key = torch.add(point_index, (d2 * float(1 << 21)).long(), alpha=1 << 32).add_(layer, alpha=1 << 52)
-        limit = ((1 << 11) - 1) << 52
+        # Depth layer first: the top 15 bits of the float32 depth (sign, exponent, 6 mantissa bits), log-spaced
+        # layers 0.8-1.6 % of the depth thick; then the squared distance to the pixel centre; then the index.
+        layer = torch.where(front, z, inf).view(torch.int32) >> 17
+        d2 = (uf - ui - 0.5).square_().add_((vf - vi - 0.5).square_())  # < 0.5, so < 2**17 once scaled by 2**18
+        torch.add(d2.mul_(float(1 << 18)).int(), layer, alpha=1 << 17, out=high)
+        limit = (int(np.array(np.inf, np.float32).view(np.int32)) >> 17) << 49
+    key = keys.view(torch.int64)[..., 0]
     buf = torch.full((Fc * Hp * Wp,), _EMPTY_KEY, dtype=torch.int64, device=dev)
     buf.scatter_reduce_(0, pix.view(-1), key.view(-1), reduce="amin", include_self=True)
     buf = buf.view(Fc, Hp, Wp)[:, 1:-1, 1:-1]
@@ -439,8 +464,9 @@ def _splat(
     du: torch.Tensor,
     dv: torch.Tensor,
     r_world: torch.Tensor,
+    colors: torch.Tensor,
     ctx: _Ctx,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """Pass 2 for a chunk of poses: footprint splatting with closing (see the module docstring).
 
     Args:
@@ -450,10 +476,12 @@ def _splat(
         du: ``(Fc, H, W) float32`` its projection's x offset from the pixel centre, pixels.
         dv: ``(Fc, H, W) float32`` its projection's y offset.
         r_world: ``(Fc, H, W) float32`` its radius in metres.
+        colors: ``(N,) int32`` packed RGB of the points.
         ctx: the render's constants.
 
     Returns:
-        ``(hit, idx, z)`` after splatting.
+        ``(hit, idx, z, rgb)`` after splatting; ``rgb`` is the ``(Fc, H, W) int32`` packed blended colour when
+        ``ctx.blend`` (None otherwise, or when nothing is splatted: then the colour is the shown point's).
     """
     import torch
     import torch.nn.functional as tnf
@@ -461,7 +489,7 @@ def _splat(
     dev = z.device
     H, W = z.shape[1:]
     if not bool(hit.any()):
-        return hit, idx, z
+        return hit, idx, z, None
     inf = torch.full((), math.inf, device=dev)
     zero = torch.zeros((), device=dev)
     one = torch.ones((), device=dev)
@@ -489,7 +517,7 @@ def _splat(
         if (ox, oy) != (0, 0) and (max(abs(ox) - 0.5, 0.0) ** 2 + max(abs(oy) - 0.5, 0.0) ** 2) <= r_cap**2
     ]
     if not offsets:
-        return hit, idx, z
+        return hit, idx, z, None
     cap = torch.tensor(caps, device=dev, dtype=torch.float32).view(-1, 1, 1)
     r_px = torch.minimum(r_px, cap)
     zi = torch.where(hit, z, inf)
@@ -509,14 +537,10 @@ def _splat(
     # 2a. The front surface: the nearest disc covering the pixel (a z-buffer over the footprints).
     z_front = zi.clone()
     r_front = rw.clone()
-    d2s, covers = [], []
     for ox, oy in offsets:
         # The neighbour q = p + o has its point at q + d_q, so at p + (o + d_q).
         d2 = (window(dup, ox, oy) + ox).square_().add_((window(dvp, ox, oy) + oy).square_())
-        cover = d2 <= window(r2p, ox, oy)
-        d2s.append(d2)
-        covers.append(cover)
-        cand = torch.where(cover, window(zp, ox, oy), inf)
+        cand = torch.where(d2 <= window(r2p, ox, oy), window(zp, ox, oy), inf)
         r_front = torch.where(cand < z_front, window(rwp, ox, oy), r_front)
         z_front = torch.minimum(z_front, cand)
     covered = z_front < inf
@@ -524,30 +548,100 @@ def _splat(
         z_lim = z_front + ctx.depth_tolerance
     else:
         z_lim = z_front + torch.maximum(SURFACE_TOLERANCE_RADII * r_front, SURFACE_TOLERANCE_REL * z_front)
-    # 2b. Closing: take the front surface where the pixel's own point is on it, or where every neighbour within
-    # the front disc's reach is covered by it or by something nearer (outside the image counts as covered).
-    reach = torch.minimum(torch.where(covered, r_front * f / torch.where(covered, z_front, one), zero), cap) + 0.5
+    # A pixel whose own point is on the front surface keeps it (pass 1 chose the most central of its points there).
+    # The others (holes, and background showing through a nearer surface's gaps) are decided below, compacted.
+    own_front = hit & (zi <= z_lim)
+    need = covered & ~own_front
+    out_idx = torch.where(own_front, idx, -1)
+    out_z = torch.where(own_front, zi, zero)
+    rgb = _blend(hit, idx, zi, du, dv, z_lim, zp, dup, dvp, r2p, idxp, offsets, colors, ctx) if ctx.blend else None
+    if not bool(need.any()):
+        return own_front, out_idx, out_z, rgb
+    Hp, Wp = H + 2 * K, W + 2 * K
+    fs, ys, xs = need.nonzero(as_tuple=True)
+    base = (fs * Hp + ys + K) * Wp + xs + K  # each pixel's flat index in the padded images
+    zl = z_lim[need]
+    reach = torch.minimum(r_front[need] * f / z_front[need], cap.view(-1)[fs]) + 0.5
     reach2 = reach.square_()
-    beyond = {n: reach2 < n for n in sorted({ox * ox + oy * oy for ox, oy in offsets})}
-    zfp = tnf.pad(z_front, pad, value=-math.inf)
-    take_front = covered.clone()
+    zp_f, dup_f, dvp_f, r2p_f, idxp_f = (a.reshape(-1) for a in (zp, dup, dvp, r2p, idxp))
+    zfp_f = tnf.pad(z_front, pad, value=-math.inf).reshape(-1)
+    # 2b. Closing: take the front surface only where every neighbour within the front disc's reach is covered by it
+    # or by something nearer (outside the image counts as covered).
+    take = torch.ones_like(zl, dtype=torch.bool)
     for ox, oy in offsets:
-        take_front &= (window(zfp, ox, oy) <= z_lim) | beyond[ox * ox + oy * oy]
-    own_front = zi <= z_lim
-    take_front |= own_front
+        n2 = float(ox * ox + oy * oy)
+        take &= (zfp_f[base + (oy * Wp + ox)] <= zl) | (reach2 < n2)
     # 2c. The covering disc of the chosen layer (the front surface, or what lies behind it) closest to the centre.
-    ok = hit & (own_front == take_front)
-    best_d2 = torch.where(ok, du * du + dv * dv, inf)
-    best_idx = torch.where(ok, idx, -1)
-    best_z = torch.where(ok, zi, inf)
-    for (ox, oy), d2, cover in zip(offsets, d2s, covers):
-        zs = window(zp, ox, oy)
-        better = cover & (d2 < best_d2) & ((zs <= z_lim) == take_front)
+    own = hit[need] & ((zi[need] <= zl) == take)
+    best_d2 = torch.where(own, du[need].square() + dv[need].square(), inf)
+    best_src = torch.where(own, base, -1)
+    for ox, oy in offsets:
+        src = base + (oy * Wp + ox)
+        d2 = (dup_f[src] + ox).square_().add_((dvp_f[src] + oy).square_())
+        better = (d2 <= r2p_f[src]) & (d2 < best_d2) & ((zp_f[src] <= zl) == take)
         best_d2 = torch.where(better, d2, best_d2)
-        best_idx = torch.where(better, window(idxp, ox, oy), best_idx)
-        best_z = torch.where(better, zs, best_z)
-    out = best_idx >= 0
-    return out, best_idx, torch.where(out, best_z, zero)
+        best_src = torch.where(better, src, best_src)
+    found = best_src >= 0
+    safe = best_src.clamp_min(0)
+    out_idx[need] = torch.where(found, idxp_f[safe], -1)
+    out_z[need] = torch.where(found, zp_f[safe], zero)
+    if rgb is not None:  # a pixel showing what lies behind the front surface shows its point's own colour
+        behind = torch.zeros_like(need)
+        behind[need] = found & ~take
+        rgb = torch.where(behind, colors[out_idx.clamp_min(0)], rgb)
+    return out_idx >= 0, out_idx, out_z, rgb
+
+
+def _blend(
+    hit: torch.Tensor,
+    idx: torch.Tensor,
+    zi: torch.Tensor,
+    du: torch.Tensor,
+    dv: torch.Tensor,
+    z_lim: torch.Tensor,
+    zp: torch.Tensor,
+    dup: torch.Tensor,
+    dvp: torch.Tensor,
+    r2p: torch.Tensor,
+    idxp: torch.Tensor,
+    offsets: list[tuple[int, int]],
+    colors: torch.Tensor,
+    ctx: _Ctx,
+) -> torch.Tensor:
+    """Blend, per pixel, the colours of the front-surface discs covering it (a soft z-buffer within the surface).
+
+    Weights are ``exp(-d^2 / (2 sigma^2))`` with ``d`` the distance in pixels from the disc's centre to the pixel
+    centre (``sigma = ctx.blend_sigma_px``), over the pixel's own point and the covering discs no farther than
+    ``z_lim`` (the same-surface bound of pass 2), so colour is interpolated between nearby samples of the surface
+    and never mixed across a depth edge.
+
+    Returns:
+        ``(Fc, H, W) int32`` packed RGB (0 where no disc of the front surface covers the pixel).
+    """
+    import torch
+
+    H, W = zi.shape[1:]
+    K = (zp.shape[1] - H) // 2
+    k = -0.5 / ctx.blend_sigma_px**2
+    zero = torch.zeros((), device=zi.device)
+
+    def unpack(packed: torch.Tensor) -> torch.Tensor:
+        return packed.contiguous().view(torch.uint8).view(*packed.shape, 4)[..., :3].permute(0, 3, 1, 2).float()
+
+    col = unpack(colors[idxp.clamp_min(0)])  # (Fc, 3, H + 2K, W + 2K) colour of each pixel's pass-1 point
+    w = torch.where(hit & (zi <= z_lim), (du.square() + dv.square()).mul_(k).exp_(), zero)
+    acc = col[:, :, K : K + H, K : K + W] * w[:, None]
+    wsum = w.clone()
+    for ox, oy in offsets:
+        rows, cols = slice(K + oy, K + oy + H), slice(K + ox, K + ox + W)
+        d2 = (dup[:, rows, cols] + ox).square_().add_((dvp[:, rows, cols] + oy).square_())
+        ok = (d2 <= r2p[:, rows, cols]) & (zp[:, rows, cols] <= z_lim)
+        w = torch.where(ok, d2.mul_(k).exp_(), zero)
+        wsum += w
+        acc.addcmul_(col[:, :, rows, cols], w[:, None])
+    out = acc.div_(wsum.clamp(min=1e-20)[:, None]).round_().clamp_(0, 255).to(torch.uint8).permute(0, 2, 3, 1)
+    packed = torch.nn.functional.pad(out, (0, 1)).contiguous().view(torch.int32)[..., 0]
+    return torch.where(wsum > 0, packed, 0)
 
 
 def _depth_edges(z: torch.Tensor, mask: torch.Tensor, threshold: float) -> torch.Tensor:
@@ -561,19 +655,21 @@ def _depth_edges(z: torch.Tensor, mask: torch.Tensor, threshold: float) -> torch
 
 
 def _outline(mask: torch.Tensor, z: torch.Tensor, tol: torch.Tensor) -> torch.Tensor:
-    """Return ``(Fc, H, W) bool``: the near side of occluding outlines.
+    """Return ``(Fc, H, W) bool``: rendered pixels on an outline.
 
-    A rendered pixel is on it when a 4-neighbour inside the image is unrendered or farther than ``z + tol`` (on
-    another, farther surface).
+    A rendered pixel is on one when a 4-neighbour inside the image is unrendered, or rendered on another surface:
+    farther than ``z + tol`` (the pixel is the near side of an occluding outline) or nearer than ``z - tol`` (the
+    far side).
     """
     import torch.nn.functional as tnf
 
     H, W = mask.shape[1:]
     empty = tnf.pad(~mask, (1, 1, 1, 1), value=False)  # outside the image: not an outline
-    zp = tnf.pad(z, (1, 1, 1, 1), value=0.0)
-    lim = z + tol
+    zp = tnf.pad(z * mask, (1, 1, 1, 1), value=0.0)  # 0 where unrendered
+    lo, hi = z - tol, z + tol
     out = mask.new_zeros(mask.shape)
     for oy, ox in ((-1, 0), (1, 0), (0, -1), (0, 1)):
         rows, cols = slice(1 + oy, 1 + oy + H), slice(1 + ox, 1 + ox + W)
-        out |= empty[:, rows, cols] | (zp[:, rows, cols] > lim)
+        zn = zp[:, rows, cols]
+        out |= empty[:, rows, cols] | (zn > hi) | ((zn < lo) & (zn > 0))
     return mask & out

@@ -63,6 +63,17 @@ def scene() -> Scene:
     )
 
 
+@pytest.fixture(scope="module")
+def pipeline_cloud(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """The same keyframe fused as the augment stage does by default: 5 mm voxels, flying pixels dropped."""
+    frames = scene.ep.frames_at(scene.t_ns)
+    views = [
+        View(f.depth_m, f.rgb, c.intrinsics, f.T_base_cam, c.name) for c, f in zip(scene.ep.cameras, frames.values())
+    ]
+    cloud = fuse_views(views, voxel_size=0.005, drop_flying=True)
+    return cloud.points, cloud.colors
+
+
 @dataclass
 class Truth:
     rgb: np.ndarray
@@ -138,6 +149,19 @@ def test_close_up_has_no_holes_with_footprint_splats(scene: Scene, base: str) ->
     print(f"\n{base} close-up hole fraction: auto {auto:.4f}, splat_radius=0 {none:.4f}")
     assert auto < 0.02
     assert none > 0.20
+
+
+def test_warp_quality_with_the_augment_stages_default_cloud(scene: Scene, pipeline_cloud: tuple) -> None:
+    points, colors = pipeline_cloud
+    assert len(points) < 0.5 * len(scene.points)  # voxel-averaged: sparser than the pixels it is rendered into
+    tr = perturbed_trajectory(scene.base["front"], scene.center, rng=np.random.default_rng(3), max_angle_deg=30.0)
+    res = render_points(points, colors, scene.K, tr.poses, device="cpu")  # splat_radius="auto"
+    rows = [_metrics(res, k, _truth(scene, T)) for k, T in enumerate(tr.poses)]
+    worst = {key: min(r[key] for r in rows) for key in ("psnr", "precision", "coverage")}
+    print(f"\nvoxel 5 mm cloud ({len(points)} points): worst {worst}")
+    for k, r in enumerate(rows):
+        assert r["psnr"] >= 28.0 and r["precision"] >= 0.98 and r["depth_err_median"] < 0.005, (k, r)
+        assert r["coverage"] >= 0.8, (k, r)
 
 
 # ------------------------------------------------------------------------------------------------ z-buffer logic
