@@ -19,6 +19,18 @@ DEPTH_AGREE_M = 0.015  # a masked pixel is right when the true depth there is wi
 SEEN_M = 0.005  # ... and the true surface point lies this close (or 1.5 local spacings) to a fused point
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread():
+    """Render on one CPU thread: under ``pytest -n 2`` two workers share 2 cores, and torch's default of one thread
+    per core oversubscribes them (each op then waits for a descheduled thread)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @dataclass
 class Scene:
     ep: SyntheticEpisode
