@@ -113,6 +113,19 @@ class Manifest(Frozen):
         return hashlib.sha256(canon.encode()).hexdigest()
 
 
+def read_yaml(path: Path, what: str) -> Any:
+    """Parse a YAML (or JSON) file; a missing file or bad YAML is a FormatError naming the file and ``what``."""
+    import yaml
+
+    path = Path(path)
+    try:
+        return yaml.safe_load(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as err:
+        raise FormatError(f"{path}: no such file (expected {what})") from err
+    except yaml.YAMLError as err:
+        raise FormatError(f"{path}: not valid YAML: {err}") from err
+
+
 def describe_validation_error(err: PydanticValidationError, limit: int = 3) -> str:
     """Turn a pydantic error into 'field a.b.0: expected ..., found ...' lines (at most ``limit``)."""
     parts = []

@@ -7,8 +7,7 @@ from typing import Any, Literal
 
 from pydantic import Field
 
-from dynarend_data.errors import FormatError
-from dynarend_data.formats.base import Frozen, Manifest
+from dynarend_data.formats.base import Frozen, Manifest, read_yaml
 
 
 class ExecutorConfig(Frozen):
@@ -45,13 +44,4 @@ class PipelineJob(Manifest):
     @classmethod
     def load(cls, path: Path) -> PipelineJob:
         """Read a YAML (or JSON) job file."""
-        import yaml
-
-        path = Path(path)
-        try:
-            data = yaml.safe_load(path.read_text(encoding="utf-8"))
-        except FileNotFoundError as err:
-            raise FormatError(f"{path}: no such file (expected a pipeline job YAML)") from err
-        except yaml.YAMLError as err:
-            raise FormatError(f"{path}: not valid YAML: {err}") from err
-        return cls.from_dict(data, source=str(path))
+        return cls.from_dict(read_yaml(path, "a pipeline job YAML"), source=str(path))

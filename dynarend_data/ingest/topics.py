@@ -33,8 +33,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from dynarend_data.errors import FormatError
-from dynarend_data.formats.base import Frozen, Manifest
+from dynarend_data.formats.base import Frozen, Manifest, read_yaml
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 EE_FRAME_HINTS = ("hand_tcp", "tcp", "ee", "end_effector", "hand", "tool0", "gripper", "flange", "link8")
@@ -100,15 +99,7 @@ class TopicMap(Manifest):
     @classmethod
     def load(cls, path: Path) -> TopicMap:
         """Read a topic map from YAML (or JSON); ``format``/``format_version`` may be omitted in hand-written maps."""
-        import yaml
-
-        path = Path(path)
-        try:
-            data = yaml.safe_load(path.read_text(encoding="utf-8"))
-        except FileNotFoundError as err:
-            raise FormatError(f"{path}: no such file (expected a topic map YAML)") from err
-        except yaml.YAMLError as err:
-            raise FormatError(f"{path}: not valid YAML: {err}") from err
+        data = read_yaml(path, "a topic map YAML")
         if isinstance(data, dict):
             data = {"format": cls.FORMAT, "format_version": cls.VERSION, **data}
         return cls.from_dict(data, source=str(path))
