@@ -29,8 +29,17 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test,diffusers,train,ray,rerun]'
 	@touch $(STAMP)
 
-# open3d's wheel links against the system library libusb-1.0; install it when it is missing.
+# open3d's wheel links against the system library libusb-1.0; the inspect page is tested in headless Chromium.
+# Install either when it is missing.
 system-deps:
+	@if command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1; then :; else \
+	  echo "setup: chromium (the test suite opens the inspect page in it) is missing; installing it with apt-get"; \
+	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO="sudo"; \
+	  if command -v apt-get >/dev/null 2>&1; then \
+	    $$SUDO apt-get update -qq && $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null \
+	      && echo "setup: installed chromium"; \
+	  else echo "setup: no apt-get here: install chromium with your package manager (one test needs it)"; fi; \
+	fi
 	@if ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then :; else \
 	  echo "setup: libusb-1.0 (needed by open3d) is missing; installing it with apt-get"; \
 	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO="sudo"; \

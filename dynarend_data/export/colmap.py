@@ -1,0 +1,71 @@
+"""``dynarend export DATASET --to colmap``: an episode's keyframes as a COLMAP model (cameras, posed images, points).
+
+Layout, per episode (COLMAP's own, which nerfstudio's ``ns-process-data``/``colmap`` dataparser and gsplat read)::
+
+    OUT/<episode>/images/<camera>/<keyframe:06d>.png   the RGB of every camera at every keyframe (as recorded)
+    OUT/<episode>/sparse/0/{cameras,images,points3D}.bin   the model, binary
+    OUT/<episode>/sparse_text/0/{cameras,images,points3D}.txt   the same model as text (for people and diffs)
+
+One COLMAP camera per physical camera (a wrist camera is one camera with a different pose per image), with its
+distortion (``OPENCV`` / ``FULL_OPENCV`` / ``OPENCV_FISHEYE``), because the images are the recorded, distorted ones.
+The world frame is the robot base; poses come from the calibration (``T_base_cam``, per frame for moving cameras).
+Points are the union of the keyframes' fused clouds, voxel-downsampled again so overlapping keyframes do not stack
+up; they have no tracks (they come from depth, not from feature matching). Written with pycolmap through
+:mod:`dynarend_data.colmap_io`, the same code ingest reads COLMAP calibrations with. Each episode is built under a
+temporary name and renamed when complete.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from dynarend_data.colmap_io import ColmapImage, ColmapPoints, write_model
+from dynarend_data.errors import ExportError
+from dynarend_data.export.common import ExportReport, episode_dirs, keyframe_cloud, keyframes_of
+from dynarend_data.geometry.pointcloud import PointCloud, Workspace, voxel_downsample
+from dynarend_data.progress import track
+
+
+def export_colmap(dataset: Path, out: Path, *, episode: str | None = None, workspace: Workspace | None = None,
+                  voxel_size: float = 0.005, overwrite: bool = False) -> ExportReport:
+    """Write one COLMAP model per episode (or only ``episode``) under ``out``."""
+    import cv2
+
+    from dynarend_data.ingest.store import EpisodeReader
+    from dynarend_data.io import atomic_output
+
+    report = ExportReport(out=Path(out))
+    for ep in track(episode_dirs(dataset, episode), "exporting COLMAP"):
+        reader = EpisodeReader(ep)
+        final = Path(out) / reader.id
+        if final.exists() and not overwrite:
+            raise ExportError(f"{final} exists: pass --overwrite or choose another --out")
+        keyframes = keyframes_of(ep)
+        cameras = {i + 1: reader.intrinsics(c) for i, c in enumerate(reader.cameras)}
+        cam_ids = {c: i + 1 for i, c in enumerate(reader.cameras)}
+        with atomic_output(final, overwrite=True, is_dir=True) as tmp:
+            images: list[ColmapImage] = []
+            clouds: list[PointCloud] = []
+            for k in keyframes:
+                for cam in reader.cameras:
+                    name = f"{cam}/{k:06d}.png"
+                    path = tmp / "images" / name
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    if not cv2.imwrite(str(path), np.ascontiguousarray(reader.rgb(cam, k)[..., ::-1])):
+                        raise ExportError(f"{path}: writing the image failed")
+                    images.append(ColmapImage(image_id=len(images) + 1, name=name, camera_id=cam_ids[cam],
+                                              T_world_cam=reader.T_base_cam(cam, k)))
+                clouds.append(keyframe_cloud(dataset, reader, k, workspace=workspace, voxel_size=voxel_size))
+            merged = PointCloud(np.concatenate([c.points for c in clouds]), np.concatenate([c.colors for c in clouds]))
+            if len(clouds) > 1 and len(merged.points):
+                merged = voxel_downsample(merged, voxel_size)
+            points = ColmapPoints(xyz=merged.points.astype(np.float64), rgb=merged.colors)
+            write_model(tmp / "sparse" / "0", cameras, images, points)
+            write_model(tmp / "sparse_text" / "0", cameras, images, points, text=True)
+        report.episodes.append(reader.id)
+        report.images += len(images)
+        report.points += len(points)
+        report.files += [final / "sparse" / "0", final / "sparse_text" / "0", final / "images"]
+    return report

@@ -1,0 +1,66 @@
+"""What every exporter needs: the episodes to export and the fused cloud of a keyframe."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dynarend_data.errors import ExportError
+from dynarend_data.geometry.pointcloud import PointCloud, Workspace
+
+
+@dataclass
+class ExportReport:
+    """What an exporter wrote."""
+
+    out: Path
+    files: list[Path] = field(default_factory=list)
+    episodes: list[str] = field(default_factory=list)
+    points: int = 0
+    images: int = 0
+
+    def summary(self) -> str:
+        """One line for people."""
+        return (f"{len(self.episodes)} episode(s): {self.images} image(s), {self.points} point(s), "
+                f"{len(self.files)} file(s) -> {self.out}")
+
+
+def episode_dirs(dataset: Path, episode: str | None) -> list[Path]:
+    """The episode folders of ``dataset`` (only ``episode`` when given); a clear error when there are none."""
+    from dynarend_data.formats import DatasetManifest
+    from dynarend_data.ingest.store import list_episodes
+
+    dataset = Path(dataset)
+    if not (dataset / DatasetManifest.FILENAME).exists():
+        raise ExportError(f"{dataset}: expected a dataset folder with {DatasetManifest.FILENAME}, found none")
+    eps = list_episodes(dataset)
+    if episode is not None:
+        eps = [e for e in eps if e.name == episode]
+        if not eps:
+            known = ", ".join(e.name for e in list_episodes(dataset)) or "none"
+            raise ExportError(f"{dataset}: no episode {episode!r} (episodes: {known})")
+    if not eps:
+        raise ExportError(f"{dataset}: no episodes (run dynarend ingest first)")
+    return eps
+
+
+def keyframes_of(episode_dir: Path) -> list[int]:
+    """The keyframes of an episode (``keyframes.json``); an error saying which command to run when missing."""
+    from dynarend_data.formats import KeyframesManifest
+
+    path = Path(episode_dir) / KeyframesManifest.FILENAME
+    if not path.exists():
+        raise ExportError(f"{path}: missing: run `dynarend keyframe` on the dataset first")
+    return list(KeyframesManifest.load(path).keyframes)
+
+
+def keyframe_cloud(dataset: Path, reader: Any, k: int, *, workspace: Workspace | None = None,
+                   voxel_size: float | None = 0.005) -> PointCloud:
+    """The fused cloud of keyframe ``k``: the augment stage's ``cloud.ply`` when it exists, else fused now."""
+    from dynarend_data.geometry.pointcloud import fuse_episode_frame
+
+    ply = Path(dataset) / "augment" / reader.id / f"{k:06d}" / "cloud.ply"
+    if ply.exists():
+        return PointCloud.load_ply(ply)
+    return fuse_episode_frame(reader, k, workspace=workspace or Workspace(), voxel_size=voxel_size)

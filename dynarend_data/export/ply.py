@@ -1,0 +1,62 @@
+"""``dynarend export DATASET --to ply``: the fused cloud of every keyframe as a PLY file, written by open3d.
+
+Layout: ``OUT/<episode>/<keyframe:06d>.ply`` (binary little-endian, ``double`` x/y/z, ``uchar`` red/green/blue, in the
+robot base frame, metres), readable by open3d, MeshLab, CloudCompare and Blender. The cloud is the augment stage's
+(``augment/<episode>/<keyframe>/cloud.ply``: cropped, flying pixels dropped, voxelised) when augment has run, else
+fused from the keyframe's RGB-D views with the same defaults. Files are written under a temporary name and renamed.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from dynarend_data.errors import ExportError
+from dynarend_data.export.common import ExportReport, episode_dirs, keyframe_cloud, keyframes_of
+from dynarend_data.geometry.pointcloud import PointCloud, Workspace
+from dynarend_data.progress import track
+
+
+def write_ply_open3d(cloud: PointCloud, path: Path) -> Path:
+    """Write ``cloud`` as a binary PLY with open3d, atomically (temporary ``.ply`` beside it, then rename)."""
+    import open3d as o3d
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(cloud.points.astype(np.float64))
+    pcd.colors = o3d.utility.Vector3dVector(cloud.colors.astype(np.float64) / 255.0)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".ply", dir=path.parent)
+    os.close(fd)
+    try:
+        if not o3d.io.write_point_cloud(Path(tmp), pcd, write_ascii=False, compressed=False):
+            raise ExportError(f"{path}: open3d could not write the PLY file")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def export_ply(dataset: Path, out: Path, *, episode: str | None = None, workspace: Workspace | None = None,
+               voxel_size: float | None = 0.005) -> ExportReport:
+    """Write the fused cloud of every keyframe of every episode (or ``episode``) under ``out``."""
+    from dynarend_data.ingest.store import EpisodeReader
+
+    report = ExportReport(out=Path(out))
+    work = [(ep, k) for ep in episode_dirs(dataset, episode) for k in keyframes_of(ep)]
+    readers: dict[Path, EpisodeReader] = {}
+    for ep, k in track(work, "exporting PLY"):
+        reader = readers.setdefault(ep, EpisodeReader(ep))
+        cloud = keyframe_cloud(dataset, reader, k, workspace=workspace, voxel_size=voxel_size)
+        if len(cloud.points) == 0:
+            raise ExportError(f"episode {reader.id} keyframe {k}: the fused cloud is empty (nothing inside the "
+                              f"workspace {workspace or Workspace()})")
+        report.files.append(write_ply_open3d(cloud, Path(out) / reader.id / f"{k:06d}.ply"))
+        report.points += len(cloud.points)
+        if reader.id not in report.episodes:
+            report.episodes.append(reader.id)
+    return report

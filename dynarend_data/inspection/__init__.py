@@ -1,0 +1,1 @@
+"""Look at the data: summaries, PNGs and a static HTML page (``dynarend inspect``)."""
