@@ -48,6 +48,10 @@ class PluginNotFoundError(DynarendError):
     """A plugin name is not registered; the message lists the available ones."""
 
 
+class MissingDependencyError(DynarendError):
+    """An optional dependency of a plugin is not installed; the message names the extra that installs it."""
+
+
 class RecordsError(DynarendError):
     """Writing or reading training records failed."""
 
