@@ -178,6 +178,18 @@ def main() -> None:
             assert count
             return time.perf_counter() - t
 
+        later = RecordsDataset(rec, decode="numpy")
+        for _ in later:  # the first epoch scans the tar headers; a training run's later epochs reuse the scan
+            pass
+
+        def read_ours_later_epoch() -> float:
+            t = time.perf_counter()
+            count = 0
+            for s in later:
+                count += len(s)
+            assert count
+            return time.perf_counter() - t
+
         def read_dd() -> float:
             return sum(dd([f"if={p}", "of=/dev/null", "bs=1M"]) for p in shards)
 
@@ -194,6 +206,12 @@ def main() -> None:
                     drop_caches()
                 td.append(read_dd())
             rows.append((label, statistics.median(to), statistics.median(td)))
+            if not fresh:
+                tl, tdl = [], []
+                for _ in range(args.repeats):
+                    tl.append(read_ours_later_epoch())
+                    tdl.append(read_dd())
+                rows.append(("warm, later epoch (headers scanned)", statistics.median(tl), statistics.median(tdl)))
         print(f"\n3. reader: {n} samples, {total / 1e9:.2f} GB, every member decoded to numpy"
               + ("" if cold else " (drop_caches not permitted: page cache warm only)"))
         for label, ro, rd in rows:

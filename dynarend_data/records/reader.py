@@ -32,7 +32,11 @@ from __future__ import annotations
 
 import hashlib
 import io
+import itertools
 import json
+import math
+import os
+import sys
 from collections import OrderedDict
 from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass
@@ -124,18 +128,18 @@ def _tar_members(fh: Any, path: Path) -> Iterator[tuple[str, bytes, int, int]]:
     header's checksum and that every member's data lies inside the file.
     """
     file_size = fh.seek(0, 2)
+    fd = fh.fileno()
     pos = 0
     long_name: str | None = None
     pax: dict[str, str] = {}
     while True:
-        fh.seek(pos)
-        block = fh.read(512)
+        block = os.pread(fd, 512, pos)  # one syscall per header; member data is never read here
         if len(block) < 512 or block == _ZERO_BLOCK:
             if 0 < len(block) < 512:
                 raise ValueError(f"truncated tar header at byte {pos}")
             return
         chksum = _octal(block[148:156], "checksum")
-        if chksum != sum(block[:148]) + 256 + sum(block[156:]):
+        if chksum != sum(block) - sum(block[148:156]) + 256:
             raise ValueError(f"bad tar header checksum at byte {pos}")
         name_b = block[0:100].split(b"\0", 1)[0]
         if block[257:262] == b"ustar":
@@ -149,8 +153,7 @@ def _tar_members(fh: Any, path: Path) -> Iterator[tuple[str, bytes, int, int]]:
             raise ValueError(f"member at byte {pos}: its {size} bytes run past the end of the {file_size}-byte file")
         pos = data_off + size + (-size) % 512
         if typeflag in (b"x", b"g", b"L", b"K"):
-            fh.seek(data_off)
-            data = fh.read(size)
+            data = os.pread(fd, size, data_off)
             if typeflag == b"x":
                 pax = _pax(data)
             elif typeflag == b"L":
@@ -245,7 +248,7 @@ def decode_member(suffix: str, data: bytes | bytearray | memoryview, *, where: s
             shape, fortran, dtype, offset = _npy_header(data)
             if dtype.hasobject:
                 raise ValueError("object arrays need pickles, which records never load")
-            count = int(np.prod(shape, dtype=np.int64))
+            count = math.prod(shape)
             arr = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
         except ValueError as err:
             raise RecordsError(f"{where}{suffix}: not a plain .npy array: {err}") from err
@@ -258,6 +261,40 @@ def decode_member(suffix: str, data: bytes | bytearray | memoryview, *, where: s
     if ext in ("txt", "text"):
         return bytes(data).decode("utf-8")
     return bytes(data)
+
+
+class _BufferPool:
+    """Sample buffers recycled once the caller has dropped every array that views them.
+
+    A fresh ``np.empty`` of a few MB is a new anonymous mapping: the kernel zero-fills each page on first touch, a
+    second pass over memory that ``dd`` (one reused buffer) does not make. Decoded arrays are views of the sample's
+    buffer and keep it alive (numpy ``base`` chain, ``torch.from_numpy``), so a buffer whose reference count is back
+    to the pool's own references is provably unused and is read into again. Buffers still referenced anywhere are
+    never touched; at most ``capacity`` are kept.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self._bufs: list[np.ndarray] = []
+
+    def get(self, n: int) -> np.ndarray:
+        """A writable uint8 buffer of at least ``n`` bytes that nothing else references (contents undefined)."""
+        free = None
+        for i in range(len(self._bufs)):
+            # references: the list, and getrefcount's argument
+            if sys.getrefcount(self._bufs[i]) == 2:
+                if self._bufs[i].nbytes >= n and (free is None or self._bufs[i].nbytes < self._bufs[free].nbytes):
+                    free = i
+                elif free is None and self._bufs[i].nbytes < n:
+                    free = -1 - i  # a free buffer too small: replaced below
+        if free is not None and free >= 0:
+            return self._bufs[free][:n]
+        buf = np.empty(max(n, 1 << 16), np.uint8)
+        if free is not None:
+            self._bufs[-1 - free] = buf
+        elif len(self._bufs) < self.capacity:
+            self._bufs.append(buf)
+        return buf[:n]
 
 
 def _field(suffix: str) -> str:
@@ -419,7 +456,8 @@ class RecordsDataset(IterableDataset):
         s = int(np.searchsorted(self._starts, g, side="right")) - 1
         return s, int(g - self._starts[s])
 
-    def _read(self, files: OrderedDict[int, Any], s: int, j: int, g: int) -> dict[str, Any]:
+    def _read(self, files: OrderedDict[int, Any], s: int, j: int, g: int, pool: _BufferPool | None = None
+              ) -> dict[str, Any]:
         ref = self._shard_refs(s)[j]
         fh = files.get(s)
         if fh is None:
@@ -440,7 +478,8 @@ class RecordsDataset(IterableDataset):
             start = ref.members[0].offset
             end = ref.members[-1].offset + ref.members[-1].size
             fh.seek(start)
-            view = np.empty(end - start, np.uint8).data  # not zero-filled (unlike a bytearray): read straight into it
+            # not zero-filled (unlike a bytearray), recycled when free: read straight into it
+            view = (pool.get(end - start) if pool is not None else np.empty(end - start, np.uint8)).data
             if fh.readinto(view) != len(view):
                 raise RecordsError(f"{where}: truncated sample")
             for m in wanted:
@@ -476,16 +515,21 @@ class RecordsDataset(IterableDataset):
     def iter_positions(self, positions: Sequence[int] | np.ndarray) -> Iterator[dict[str, Any]]:
         """Yield the samples at unshuffled indices ``positions``, in that order (read in file order per block)."""
         files: OrderedDict[int, Any] = OrderedDict()
+        chunk = max(1, self.block_size)
+        pool = _BufferPool(2 * chunk + 4)  # a block in flight, plus what the consumer holds (a batch, a prefetch)
         try:
             pos = np.asarray(positions, dtype=np.int64)
-            chunk = max(1, self.block_size)
             for a in range(0, len(pos), chunk):
                 block = pos[a : a + chunk]
                 located = [self._locate(int(g)) for g in block]
+                if all(x < y for x, y in itertools.pairwise(located)):  # already in file order: no need to hold
+                    for k in range(len(block)):                        # the block (fewer live buffers)
+                        yield self._read(files, *located[k], int(block[k]), pool)
+                    continue
                 got: dict[int, dict[str, Any]] = {}
                 for k in sorted(range(len(block)), key=lambda k: located[k]):
                     s, j = located[k]
-                    got[k] = self._read(files, s, j, int(block[k]))
+                    got[k] = self._read(files, s, j, int(block[k]), pool)
                 for k in range(len(block)):
                     yield got.pop(k)
         finally:

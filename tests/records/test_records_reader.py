@@ -217,3 +217,28 @@ def test_truncated_and_corrupt_headers_are_errors(built_records, tmp_path):
     (tmp_path / "bad.tar").write_bytes(bytes(bad))
     with pytest.raises(RecordsError, match="checksum"):
         scan_shard(tmp_path / "bad.tar")
+
+
+@pytest.mark.parametrize(("decode", "shuffle"), [("numpy", False), ("torch", False), ("numpy", True)])
+def test_recycled_buffers_never_overwrite_held_samples(built_records, decode, shuffle):
+    """The reader recycles a sample's read buffer once nothing references it; samples a caller keeps (whole, or
+    one array of them, or a torch tensor) must keep their values while the reader goes on."""
+    out = built_records[1]
+    reference = {s["__key__"]: {k: np.array(v, copy=True) for k, v in s.items() if isinstance(v, np.ndarray)}
+                 for s in RecordsDataset(out, decode="numpy", block_size=1)}
+    kept_whole, kept_one = [], []
+    for n, s in enumerate(RecordsDataset(out, decode=decode, shuffle=shuffle, seed=3, block_size=4)):
+        if n % 3 == 0:
+            kept_whole.append(s)
+        elif n % 3 == 1:
+            kept_one.append((s["__key__"], s["t.rgb"]))  # only one array: its buffer must stay untouched
+        # every third sample is dropped at once: its buffer may be reused
+    assert kept_whole and kept_one
+    for s in kept_whole:
+        ref = reference[s["__key__"]]
+        for k, v in ref.items():
+            got = s[k].numpy() if decode == "torch" else s[k]
+            assert np.array_equal(got, v), (s["__key__"], k)
+    for key, rgb in kept_one:
+        got = rgb.numpy() if decode == "torch" else rgb
+        assert np.array_equal(got, reference[key]["t.rgb"]), key
