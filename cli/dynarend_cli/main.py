@@ -10,7 +10,16 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
-from dynarend_cli import cmd_export, cmd_inspect, cmd_keyframe, cmd_plugins, cmd_records, cmd_validate, commands
+from dynarend_cli import (
+    cmd_export,
+    cmd_inspect,
+    cmd_keyframe,
+    cmd_plugins,
+    cmd_records,
+    cmd_run,
+    cmd_validate,
+    commands,
+)
 
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
     "demo": ("synthetic recording -> every stage that exists, and a report of what was made", commands.add_demo,
@@ -27,6 +36,8 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callab
                 cmd_records.add_records, cmd_records.run_records),
     "validate": ("check a dataset or a records folder: schemas, files, checksums, geometry and time sanity",
                  cmd_validate.add_validate, cmd_validate.run_validate),
+    "run": ("a batch job over many recordings (pipelines/*.yaml): resumable, local process pool or Ray",
+            cmd_run.add_run, cmd_run.run_run),
     "inspect": ("look at a dataset (summaries, frame grids, timelines, contact sheets, index.html) or a training run",
                 cmd_inspect.add_inspect, cmd_inspect.run_inspect),
     "export": ("export fused clouds (PLY), a COLMAP model or a rerun recording", cmd_export.add_export,

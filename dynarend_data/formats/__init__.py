@@ -14,6 +14,7 @@ from dynarend_data.formats.records import RecordsIndex, ShardEntry
 
 def all_manifests() -> dict[str, type[Manifest]]:
     """Schema file stem -> manifest class, for every on-disk format."""
+    from dynarend_data.formats.pipeline import PipelineReport
     from dynarend_data.ingest.topics import TopicMap
     from dynarend_data.synthetic.ground_truth import GroundTruth
 
@@ -24,6 +25,7 @@ def all_manifests() -> dict[str, type[Manifest]]:
         "augment_trajectory": AugmentTrajectory,
         "records_index": RecordsIndex,
         "pipeline": PipelineJob,
+        "pipeline_report": PipelineReport,
         "topic_map": TopicMap,
         "synthetic_ground_truth": GroundTruth,
     }

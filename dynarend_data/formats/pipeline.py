@@ -1,4 +1,10 @@
-"""``pipelines/<job>.yaml``: a declarative batch job (YAML on disk, validated as this model)."""
+"""``pipelines/<job>.yaml``: a declarative batch job, and ``<output>/report.json``: what a run of it did.
+
+A job names its recordings (paths and globs; kinds auto-detected), the topic map, each stage's options (the keyword
+arguments of that stage's config model, checked by :mod:`dynarend_data.pipeline.job` when the job is loaded), the
+output folder and the executor. Relative paths are relative to the job file's folder. Hand-written job files may
+leave out ``format`` and ``format_version``.
+"""
 
 from __future__ import annotations
 
@@ -9,23 +15,47 @@ from pydantic import Field
 
 from dynarend_data.formats.base import Frozen, Manifest, read_yaml
 
+SYNTH_FORMATS = ("ros1", "ros2-sqlite", "ros2-mcap", "mcap", "rlbench")
+STAGE_NAMES = ("ingest", "keyframe", "augment", "records")
+
 
 class ExecutorConfig(Frozen):
-    """Where the job's tasks run."""
+    """Where the job's tasks run: a local process pool (default) or Ray."""
 
     kind: Literal["local", "ray"] = "local"
-    workers: int = Field(1, ge=1)
+    workers: int | None = Field(
+        None, ge=1, description="local: worker processes (default: CPU cores); ray: CPUs of a local Ray it starts"
+    )
     address: str | None = Field(None, description="Ray cluster address, e.g. 'auto'; None starts a local Ray")
-    num_gpus_per_generator: float = Field(0.0, ge=0.0)
+    num_gpus_per_generator: float = Field(
+        0.0, ge=0.0, description="ray: GPUs of each augment actor when a generator other than 'none' runs"
+    )
+    generator_actors: int = Field(1, ge=1, description="ray: size of the augment actor pool (GPU generators)")
+    max_retries: int = Field(
+        2, ge=0, description="reruns of a task whose worker process died (not of a task that raised an error)"
+    )
 
 
 class PipelineStages(Frozen):
-    """Per-stage configuration (keyword arguments of each stage's config model)."""
+    """Per-stage options: the keyword arguments of each stage's config model; null turns a stage off."""
 
-    ingest: dict[str, Any] = Field(default_factory=dict)
-    keyframe: dict[str, Any] = Field(default_factory=dict)
-    augment: dict[str, Any] | None = None
-    records: dict[str, Any] | None = None
+    ingest: dict[str, Any] = Field(default_factory=dict, description="IngestConfig (topic_map: use 'topics')")
+    keyframe: dict[str, Any] = Field(default_factory=dict, description="KeyframeConfig")
+    augment: dict[str, Any] | None = Field(None, description="AugmentConfig; null (default) = no augment stage")
+    records: dict[str, Any] | None = Field(default_factory=dict, description="RecordsConfig; null = no records")
+
+
+class SyntheticSources(Frozen):
+    """Synthetic recordings the job writes before it starts, when ``out`` does not exist (for demos and tests)."""
+
+    out: str = Field(description="folder to write them into (list it, or globs inside it, under 'sources')")
+    formats: list[Literal["ros1", "ros2-sqlite", "ros2-mcap", "mcap", "rlbench"]] = Field(
+        min_length=1, description="one recording per entry, in this format"
+    )
+    seed: int = Field(0, description="recording i uses seed + i")
+    scene: dict[str, Any] = Field(
+        default_factory=dict, description="SynthConfig options, e.g. duration_s, width, height, camera_rate_hz"
+    )
 
 
 class PipelineJob(Manifest):
@@ -34,14 +64,69 @@ class PipelineJob(Manifest):
     FORMAT = "dynarend.pipeline"
     VERSION = 1
 
-    name: str
+    name: str = Field(min_length=1)
     sources: list[str] = Field(min_length=1, description="paths or globs of recordings; kinds are auto-detected")
-    topics: dict[str, str] = Field(default_factory=dict, description="role -> topic, e.g. front.rgb -> /cam/image")
+    topics: str | dict[str, Any] | None = Field(
+        None, description="topic map: a YAML file (schemas/topic_map.schema.json) or the map inline; "
+                          "None = proposed per recording"
+    )
     stages: PipelineStages = PipelineStages()
-    output: str = Field(description="dataset folder; records go to <output>/records unless set in stages.records")
+    output: str = Field(description="job folder: dataset/ (all episodes), records/ (one index), work/, report.json")
     executor: ExecutorConfig = ExecutorConfig()
+    synthetic: SyntheticSources | None = Field(None, description="synthetic recordings to write first (demos)")
 
     @classmethod
     def load(cls, path: Path) -> PipelineJob:
-        """Read a YAML (or JSON) job file."""
-        return cls.from_dict(read_yaml(path, "a pipeline job YAML"), source=str(path))
+        """Read a YAML (or JSON) job file; errors name the file and the field."""
+        data = read_yaml(path, "a pipeline job YAML")
+        if isinstance(data, dict):
+            data = {"format": cls.FORMAT, "format_version": cls.VERSION, **data}
+        return cls.from_dict(data, source=str(path))
+
+
+class StageRun(Frozen):
+    """One stage of one recording in a run."""
+
+    stage: str
+    status: Literal["ran", "up-to-date", "failed", "not-run", "off"]
+    seconds: float = Field(0.0, ge=0)
+    reason: str = Field("", description="why it ran (no output, config changed, forced, ...) or did not")
+    error: str | None = None
+
+
+class RecordingRun(Frozen):
+    """One recording in a run: its episode id, source, kind, outcome and stages."""
+
+    id: str
+    source: str
+    kind: str
+    status: Literal["done", "failed"]
+    seconds: float = Field(0.0, ge=0)
+    attempts: int = Field(1, ge=0, description="tasks started (more than 1 when a worker process died)")
+    stages: list[StageRun]
+    error: str | None = None
+    warnings: list[str] = Field(default_factory=list)
+
+
+class PipelineReport(Manifest):
+    """``<output>/report.json``: per recording, per stage: status, time, error; then the merged outputs."""
+
+    FORMAT = "dynarend.pipeline_report"
+    VERSION = 1
+    FILENAME = "report.json"
+
+    job: str = Field(description="job name")
+    job_file: str
+    executor: str
+    workers: int = Field(ge=1)
+    started_at: str = Field(description="ISO 8601 UTC")
+    seconds: float = Field(ge=0)
+    recordings: list[RecordingRun]
+    dataset: str | None = Field(None, description="merged dataset folder (None when no recording succeeded)")
+    records: str | None = Field(None, description="merged records folder")
+    episodes: int = Field(0, ge=0)
+    samples: int = Field(0, ge=0)
+    shards: int = Field(0, ge=0)
+    failed: int = Field(0, ge=0, description="recordings that failed")
+    errors: list[str] = Field(default_factory=list, description="errors of the job itself (e.g. merging)")
+    exit_code: int

@@ -135,13 +135,25 @@ def episode_id_of(rec: Recording) -> str:
 
 
 def run_ingest(
-    cfg: IngestConfig, sources: Sequence[Path], out: Path, *, log: Callable[[str], None] | None = None
+    cfg: IngestConfig,
+    sources: Sequence[Path],
+    out: Path,
+    *,
+    log: Callable[[str], None] | None = None,
+    episode_id: str | None = None,
 ) -> IngestReport:
-    """Ingest every recording of ``sources`` into the dataset folder ``out``."""
+    """Ingest every recording of ``sources`` into the dataset folder ``out``.
+
+    ``episode_id`` names the episode when ``sources`` hold exactly one recording (the batch runner assigns ids
+    across many single-recording datasets); by default ids come from the recordings' names.
+    """
     from dynarend_data.ingest.store import write_episode
 
     out = Path(out)
     recordings = find_recordings(sources)
+    if episode_id is not None and len(recordings) != 1:
+        raise IngestError(f"episode_id {episode_id!r} names one episode, but the sources hold {len(recordings)} "
+                          f"recordings")
     if out.exists() and not cfg.overwrite:
         raise IngestError(f"{out} exists: choose another --out or pass --overwrite")
     calibration = _load_calibration(cfg)
@@ -152,7 +164,7 @@ def run_ingest(
         episodes_dir = tmp / "episodes"
         episodes_dir.mkdir(parents=True)
         for rec in track(recordings, "ingesting recordings"):
-            eid = episode_id_of(rec)
+            eid = episode_id if episode_id is not None else episode_id_of(rec)
             base, k = eid, 1
             while eid in ids:
                 k += 1

@@ -29,6 +29,7 @@ import io
 import json
 import os
 import re
+import shutil
 import tarfile
 import threading
 import time
@@ -74,6 +75,7 @@ __all__ = [
     "dataset_hash",
     "encode_sample",
     "fuse_points",
+    "merge_records",
     "plan_samples",
     "shard_name",
 ]
@@ -235,7 +237,8 @@ def _augment_manifests(dataset: Path, episode: str) -> list[tuple[Path, AugmentT
 def dataset_hash(dataset: Path) -> str:
     """Return the sha256 over the manifests a build reads (its ``dataset_hash``).
 
-    That is ``dataset.json``, each ``episode.json``, ``keyframes.json`` and augment ``poses.json`` (canonical JSON,
+    That is ``dataset.json`` (without the stages' ``finished_at`` times, so rerunning a stage that writes the same
+    output keeps the hash), each ``episode.json``, ``keyframes.json`` and augment ``poses.json`` (canonical JSON,
     so formatting does not matter), and teacher feature files by name and size.
 
     Args:
@@ -250,7 +253,11 @@ def dataset_hash(dataset: Path) -> str:
 
 
 def _dataset_hash(dataset: Path, manifest: DatasetManifest, keyframes: dict[str, KeyframesManifest]) -> str:
-    parts: list[str] = [f"dataset:{manifest.content_hash()}"]
+    doc = manifest.model_dump(mode="json")
+    for record in doc.get("stages", {}).values():  # when a stage ran is not what the dataset holds
+        record.pop("finished_at", None)
+    canon = json.dumps(doc, sort_keys=True, separators=(",", ":"))
+    parts: list[str] = [f"dataset:{hashlib.sha256(canon.encode()).hexdigest()}"]
     for ep in sorted(keyframes):
         ep_dir = dataset / "episodes" / ep
         try:
@@ -1087,3 +1094,109 @@ def build_records(
         raise RecordsError(f"{out}: writing records failed: {err}") from err
     return RecordsReport(out=out, index=index, resumed_shards=resumed, skipped=skipped, augment_views=generated,
                          seconds=time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------------------------------------ merging
+
+
+def merge_records(parts: Sequence[Path], out: Path, *, dataset_hash: str, overwrite: bool = False) -> RecordsReport:
+    """Merge complete records folders into one: their shards renumbered in order, then one ``index.json``.
+
+    The batch runner builds records per recording (independently, in parallel) and merges them with this. Shards
+    keep their bytes (hard-linked when the filesystem allows, else copied): part 0's shards become
+    ``shard-000000.tar``, ... followed by part 1's, so the merged folder is a deterministic function of the parts
+    and their order. Merging into a folder that already holds exactly this merge writes nothing.
+
+    Args:
+        parts: complete records folders (each with ``index.json``), all built with the same config.
+        out: the merged records folder.
+        dataset_hash: the ``dataset_hash`` of the merged index (that of the dataset the parts together came from).
+        overwrite: replace complete records in ``out`` that differ from this merge.
+
+    Returns:
+        The report (``resumed_shards`` counts the shards already in place when nothing had to be written).
+
+    Raises:
+        RecordsError: no parts, a part without ``index.json`` or with a missing or resized shard, parts built
+            with different configs or sample layouts, or differing complete records in ``out`` without
+            ``overwrite``.
+    """
+    t0 = time.perf_counter()
+    out = Path(out)
+    if not parts:
+        raise RecordsError(f"{out}: no records to merge")
+    indexes: list[RecordsIndex] = []
+    for part in parts:
+        try:
+            indexes.append(RecordsIndex.load(Path(part) / RecordsIndex.FILENAME))
+        except FormatError as err:
+            raise RecordsError(f"{part}: not complete records: {err}") from err
+    for part, idx in zip(parts[1:], indexes[1:]):
+        first = indexes[0]
+        if (idx.config_hash, idx.sample_layout_version) != (first.config_hash, first.sample_layout_version):
+            raise RecordsError(f"{part}: built with config {idx.config_hash[:12]} (sample layout "
+                               f"v{idx.sample_layout_version}), but {parts[0]} with {first.config_hash[:12]} "
+                               f"(v{first.sample_layout_version}): records of different configs do not merge")
+    sources: list[Path] = []
+    entries: list[ShardEntry] = []
+    for part, idx in zip(parts, indexes):
+        for e in idx.shards:
+            sources.append(Path(part) / e.name)
+            entries.append(e.model_copy(update={"name": shard_name(len(entries))}))
+    total = sum(e.samples for e in entries)
+    first = indexes[0]
+    index = RecordsIndex(
+        dataset_hash=dataset_hash,
+        config_hash=first.config_hash,
+        sample_layout_version=first.sample_layout_version,
+        shards=entries,
+        total_samples=total,
+        bytes_per_sample=sum(e.bytes for e in entries) / total if total else 0.0,
+        config=first.config,
+        sample_layout=first.sample_layout,
+    )
+    if (out / RecordsIndex.FILENAME).is_file():
+        try:
+            current: RecordsIndex | None = RecordsIndex.load(out / RecordsIndex.FILENAME)
+        except FormatError:
+            current = None
+        in_place = all((out / e.name).is_file() and (out / e.name).stat().st_size == e.bytes for e in entries)
+        if current == index and in_place:
+            return RecordsReport(out=out, index=index, resumed_shards=len(entries),
+                                 seconds=time.perf_counter() - t0)
+        if not overwrite:
+            raise RecordsError(f"{out}: complete records of another merge exist ({RecordsIndex.FILENAME} is "
+                               f"present): pass overwrite=True to replace them")
+    try:
+        _prepare_out(out, overwrite=True)
+        for src, entry in zip(sources, entries):
+            if not src.is_file() or src.stat().st_size != entry.bytes:
+                raise RecordsError(f"{src}: missing or not {entry.bytes} bytes as its {RecordsIndex.FILENAME} says")
+            tmp = out / f".{entry.name}.tmp"
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+            try:
+                os.link(src, tmp)
+            except OSError:  # no hard links here (another filesystem, FAT, some network mounts): copy
+                shutil.copyfile(src, tmp)
+            os.replace(tmp, out / entry.name)
+        for p in out.iterdir():  # leftovers of an earlier, longer merge
+            m = _SHARD_RE.match(p.name)
+            if (m and int(m.group(1)) >= len(entries)) or p.name.endswith(".tmp"):
+                p.unlink()
+        cfg_doc = {
+            "format": CONFIG_FORMAT,
+            "format_version": 1,
+            "config": first.config,
+            "config_hash": first.config_hash,
+            "dataset_hash": dataset_hash,
+            "sample_layout": first.sample_layout,
+            "sample_layout_version": first.sample_layout_version,
+        }
+        atomic_write_text(out / CONFIG_FILENAME, json.dumps(cfg_doc, indent=2, sort_keys=True) + "\n")
+        _fsync_dir(out)
+        index.save(out / RecordsIndex.FILENAME)
+        _fsync_dir(out)
+    except OSError as err:
+        raise RecordsError(f"{out}: merging records failed: {err}") from err
+    return RecordsReport(out=out, index=index, seconds=time.perf_counter() - t0)

@@ -1,0 +1,140 @@
+"""The Ray executor: the same tasks as the local executor, as Ray tasks; GPU generators as an actor pool.
+
+* ``address`` (job ``executor.address`` or ``--address``) connects to a cluster (``auto``: the one this node
+  belongs to); without one a local Ray is started with ``workers`` CPUs and shut down at the end. When Ray is
+  already initialised in this process (a notebook, a test), it is used as it is and left running.
+* Each recording is one Ray task (``num_cpus=1``) running its stages, as locally. When augment runs a generator
+  other than ``none`` and ``executor.num_gpus_per_generator`` > 0, a recording becomes three chained calls:
+  ingest + keyframe as a task, augment on one of ``executor.generator_actors`` actors holding that many GPUs each
+  (the generator's weights load once per actor, not once per recording), records as a task.
+* Retries: a task whose worker process dies is rerun by Ray up to ``max_retries`` times (``max_retries``; actors
+  ``max_restarts`` / ``max_task_retries``); a stage that raises is not retried: the task records the error and
+  returns, as locally. Stages write atomically and resume, so a rerun continues where the dead one stopped.
+* Every task writes into the job's output folder, which must therefore be on a file system every node sees (NFS,
+  a cluster file system); records are written per recording there and merged into one index by the driver.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable
+from typing import Any
+
+from dynarend_data.errors import PipelineError
+from dynarend_data.formats.pipeline import RecordingRun, StageRun
+from dynarend_data.pipeline.plan import TaskSpec
+from dynarend_data.pipeline.task import failed_run, run_task
+
+__all__ = ["RayExecutor"]
+
+
+def _combine(previous: RecordingRun | None, run: RecordingRun) -> RecordingRun:
+    """One run from the runs of consecutive parts of a recording's stages."""
+    if previous is None:
+        return run
+    stages = [*previous.stages, *run.stages]
+    error = previous.error or run.error
+    return run.model_copy(update={
+        "stages": stages, "error": error, "status": "failed" if error else "done",
+        "seconds": round(sum(s.seconds for s in stages), 3), "warnings": [*previous.warnings, *run.warnings],
+    })
+
+
+def _ray_task(spec: TaskSpec, previous: RecordingRun | None = None) -> RecordingRun:
+    """Run ``spec`` after ``previous`` (the run of the recording's earlier stages, if it was split)."""
+    os.environ["DYNAREND_NO_PROGRESS"] = "1"
+    if previous is not None and previous.status == "failed":
+        rest = [StageRun(stage=s.stage, status="not-run" if s.todo else ("off" if s.off else "up-to-date"),
+                         reason=s.reason) for s in spec.steps]
+        return previous.model_copy(update={"stages": [*previous.stages, *rest]})
+    return _combine(previous, run_task(spec))
+
+
+class _AugmentActor:
+    """Holds a GPU (and, through the plugin registry's caches, a generator's weights) across recordings."""
+
+    def run(self, spec: TaskSpec, previous: RecordingRun | None) -> RecordingRun:
+        """Run the augment step of ``spec`` after ``previous``."""
+        return _ray_task(spec, previous)
+
+
+class RayExecutor:
+    """Run tasks on Ray.
+
+    Args:
+        address: cluster address, or None to start a local Ray (when none is initialised).
+        workers: CPUs of a local Ray this starts (None: all cores).
+        max_retries: reruns of a task whose worker died.
+        num_gpus: GPUs of each augment actor (0: augment runs inside the recording's task).
+        actors: augment actors in the pool.
+        on_done: called with each recording's run as it finishes.
+    """
+
+    def __init__(self, *, address: str | None = None, workers: int | None = None, max_retries: int = 2,
+                 num_gpus: float = 0.0, actors: int = 1,
+                 on_done: Callable[[RecordingRun], None] | None = None) -> None:
+        self.address = address
+        self.workers = workers
+        self.max_retries = max_retries
+        self.num_gpus = num_gpus
+        self.actors = actors
+        self.on_done = on_done
+
+    def run(self, tasks: list[TaskSpec]) -> list[RecordingRun]:
+        """Run ``tasks``; return one run per task (in the order they finished)."""
+        if not tasks:
+            return []
+        try:
+            import ray
+        except ImportError as err:
+            raise PipelineError("--executor ray needs Ray: pip install 'dynarend-data[ray]'") from err
+        started = False
+        if not ray.is_initialized():
+            kwargs: dict[str, Any] = {"address": self.address} if self.address else {"num_cpus": self.workers}
+            try:
+                ray.init(**kwargs, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
+            except (ConnectionError, RuntimeError, ValueError) as err:
+                where = f"the Ray cluster at {self.address!r}" if self.address else "a local Ray"
+                raise PipelineError(f"--executor ray: could not start or reach {where}: {err}") from err
+            started = True
+        try:
+            return self._run(ray, tasks)
+        finally:
+            if started:
+                ray.shutdown()
+
+    def _run(self, ray: Any, tasks: list[TaskSpec]) -> list[RecordingRun]:
+        task_fn = ray.remote(num_cpus=1, max_retries=self.max_retries, retry_exceptions=False)(_ray_task)
+        cfg = tasks[0].configs.augment
+        pool: list[Any] = []
+        if cfg is not None and getattr(cfg, "generator", "none") != "none" and self.num_gpus > 0:
+            actor_cls = ray.remote(_AugmentActor).options(num_cpus=1, num_gpus=self.num_gpus,
+                                                          max_restarts=self.max_retries,
+                                                          max_task_retries=self.max_retries)
+            pool = [actor_cls.remote() for _ in range(self.actors)]
+        refs: dict[Any, TaskSpec] = {}
+        for i, t in enumerate(tasks):
+            if pool and any(s.stage == "augment" and s.todo for s in t.steps):
+                ref = task_fn.remote(t.with_steps(("ingest", "keyframe")), None)
+                ref = pool[i % len(pool)].run.remote(t.with_steps(("augment",)), ref)
+                ref = task_fn.remote(t.with_steps(("records",)), ref)
+            else:
+                ref = task_fn.remote(t, None)
+            refs[ref] = t
+        results: list[RecordingRun] = []
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                t = refs[ref]
+                try:
+                    run: RecordingRun = ray.get(ref)
+                except Exception as err:  # the worker died more than max_retries times, or Ray failed
+                    msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+                    run = failed_run(t, f"the Ray task of {t.recording} failed after {self.max_retries} "
+                                        f"retries: {type(err).__name__}: {msg}", self.max_retries + 1)
+                results.append(run)
+                if self.on_done is not None:
+                    self.on_done(run)
+        return results

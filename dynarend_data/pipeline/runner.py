@@ -1,0 +1,192 @@
+"""``run_job``: plan a job, run what is left on an executor, merge the outputs, write the report.
+
+Output layout of a job (``output`` in the job file)::
+
+    <output>/dataset/            one dataset: every finished recording's episode (+ augment), dataset.json last
+    <output>/records/            one records folder: every recording's shards, one index.json (last)
+    <output>/report.json         what the last run did: per recording, per stage, status, time, error
+    <output>/work/<id>/dataset/  the recording's own dataset (ingest, keyframe, augment write here)
+    <output>/work/<id>/records/  the recording's own records (merged into records/)
+    <output>/.pipeline/          lock (one run at a time), recording hash cache
+
+Every recording's work is independent of the others' (isolation, parallelism, resumption); the merge is a
+deterministic function of their outputs (see :mod:`dynarend_data.pipeline.merge`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dynarend_data.errors import DynarendError, PipelineError
+from dynarend_data.formats.pipeline import PipelineReport, RecordingRun, StageRun
+from dynarend_data.io import atomic_output
+from dynarend_data.pipeline.job import Job
+from dynarend_data.pipeline.merge import merge_dataset, merge_records, now
+from dynarend_data.pipeline.plan import Plan, TaskSpec, plan_job
+from dynarend_data.pipeline.report import ProgressDisplay
+
+__all__ = ["RunOptions", "RunResult", "run_job", "write_synthetic"]
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How to run a job (command-line overrides of the job file's executor)."""
+
+    executor: str | None = None
+    workers: int | None = None
+    address: str | None = None
+    force: tuple[str, ...] = ()
+    dry_run: bool = False
+    report: Path | None = None
+    progress: bool | None = None  # None: on a terminal, not in CI
+
+
+@dataclass
+class RunResult:
+    """A run: its plan, the report (None for a dry run) and the exit code (1 when anything failed)."""
+
+    plan: Plan | None
+    report: PipelineReport | None
+    exit_code: int
+    notes: list[str] = field(default_factory=list)
+
+
+@contextlib.contextmanager
+def _locked(out: Path) -> Iterator[None]:
+    """Hold ``<out>/.pipeline/lock`` (one run per output folder); released when the process ends, even killed."""
+    path = out / ".pipeline" / "lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX: no lock
+        yield
+        return
+    with open(path, "a+") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise PipelineError(f"{out}: another `dynarend run` is writing here (it holds {path}); wait for it to "
+                                f"finish or stop it") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def write_synthetic(job: Job) -> Path | None:
+    """Write the job's synthetic recordings when their folder does not exist; return it (None: nothing written)."""
+    syn = job.spec.synthetic
+    if syn is None:
+        return None
+    out = job.resolve(syn.out)
+    if out.exists():
+        return None
+    from dynarend_data.synthetic.config import SynthConfig
+    from dynarend_data.synthetic.run import synthesize
+
+    with atomic_output(out, is_dir=True) as tmp:
+        for i, fmt in enumerate(syn.formats):
+            eid = f"synth_{i:02d}_{fmt.replace('-', '_')}"
+            cfg = SynthConfig(**{**syn.scene, "seed": syn.seed + i, "episode_id": eid})
+            synthesize([cfg], tmp / f"{i:02d}_{fmt}", fmt)
+    return out
+
+
+def _up_to_date(t: TaskSpec) -> RecordingRun:
+    stages = [StageRun(stage=s.stage, status="off" if s.off else "up-to-date", reason=s.reason) for s in t.steps]
+    return RecordingRun(id=t.id, source=str(t.recording), kind=t.kind, status="done", attempts=0, stages=stages)
+
+
+def _execute(job: Job, plan: Plan, kind: str, workers: int, options: RunOptions) -> list[RecordingRun]:
+    todo = plan.todo
+    n_stages = sum(len(t.todo) for t in todo)
+    ex = job.spec.executor
+    with ProgressDisplay(len(todo), n_stages, enabled=options.progress) as bar:
+        if kind == "ray":
+            from dynarend_data.pipeline.ray_executor import RayExecutor
+
+            ray_ex = RayExecutor(address=options.address or ex.address, workers=options.workers or ex.workers,
+                                 max_retries=ex.max_retries, num_gpus=ex.num_gpus_per_generator,
+                                 actors=ex.generator_actors,
+                                 on_done=lambda r: bar.done(r, stages_from_events=False))
+            return ray_ex.run(todo)
+        from dynarend_data.pipeline.local import LocalExecutor
+
+        local = LocalExecutor(workers, max_retries=ex.max_retries, on_event=bar.event,
+                              on_done=lambda r: bar.done(r, stages_from_events=True))
+        return local.run(todo)
+
+
+def run_job(job: Job, options: RunOptions | None = None, *, log: Callable[[str], None] | None = None) -> RunResult:
+    """Plan ``job``, run the stages still to do, merge the outputs and write ``<output>/report.json``.
+
+    Args:
+        job: the loaded job (:func:`~dynarend_data.pipeline.job.load_job`).
+        options: executor overrides, ``--force`` stages, ``--dry-run``.
+        log: called with lines for people (synthetic recordings written, ...).
+
+    Returns:
+        The plan, the report and the exit code: 1 when a recording or the merge failed, else 0. A dry run writes
+        nothing and returns the plan only.
+
+    Raises:
+        PipelineError: a bad source or option, another run holding the output folder, an executor that cannot
+            start.
+    """
+    options = options or RunOptions()
+    say = log or (lambda _s: None)
+    kind = options.executor or job.spec.executor.kind
+    if kind not in ("local", "ray"):
+        raise PipelineError(f"--executor {kind}: expected local or ray")
+    workers = options.workers or job.spec.executor.workers or os.cpu_count() or 1
+    notes = []
+    syn = job.spec.synthetic
+    if syn is not None and options.dry_run and not job.resolve(syn.out).exists():
+        notes.append(f"synthetic: {job.resolve(syn.out)} does not exist; the run writes {len(syn.formats)} "
+                     f"recording(s) there first ({', '.join(syn.formats)}), then every stage runs for each")
+        return RunResult(None, None, 0, notes)
+    if options.dry_run:
+        return RunResult(plan_job(job, force=options.force, workers=workers, save_hashes=False), None, 0, notes)
+    t0 = time.perf_counter()
+    started = now()
+    job.output.mkdir(parents=True, exist_ok=True)
+    with _locked(job.output):
+        written = write_synthetic(job)
+        if written is not None:
+            say(f"synthetic: wrote {len(syn.formats) if syn else 0} recording(s) into {written}")
+        plan = plan_job(job, force=options.force, workers=workers)
+        ran = {r.id: r for r in _execute(job, plan, kind, workers, options)}
+        missing = [t.id for t in plan.todo if t.id not in ran]
+        if missing:  # pragma: no cover - an executor returns one run per task
+            raise PipelineError(f"the executor returned no result for {missing[0]}")
+        runs = [ran[t.id] if t.todo else _up_to_date(t) for t in plan.tasks]
+        ok = [r.id for r in runs if r.status == "done"]
+        errors: list[str] = []
+        dataset = records = None
+        episodes = samples = shards = 0
+        if ok:
+            changed = any(s.status == "ran" for r in runs for s in r.stages)
+            try:
+                dataset_dir, _ = merge_dataset(job, ok, changed=changed)
+                dataset, episodes = str(dataset_dir), len(ok)
+                if job.configs.records is not None:
+                    rep = merge_records(job, ok)
+                    records, samples, shards = str(rep.out), rep.samples, rep.shards
+            except DynarendError as err:
+                errors.append(str(err))
+        failed = sum(r.status == "failed" for r in runs)
+        report = PipelineReport(
+            job=job.spec.name, job_file=str(job.path), executor=kind, workers=workers, started_at=started,
+            seconds=round(time.perf_counter() - t0, 3), recordings=runs, dataset=dataset, records=records,
+            episodes=episodes, samples=samples, shards=shards, failed=failed, errors=errors,
+            exit_code=1 if failed or errors else 0,
+        )
+        report.save(job.output / PipelineReport.FILENAME)
+        if options.report is not None:
+            report.save(options.report)
+    return RunResult(plan, report, report.exit_code, notes)
