@@ -39,7 +39,7 @@ def run_demo(out: Path, *, overwrite: bool = False, log: Callable[[str], None] =
     report = DemoReport(out=out)
     cfg = SynthConfig(seed=0, duration_s=10.0, width=320, height=240, num_cameras=2, wrist_camera=True)
 
-    steps = 7
+    steps = 8
     log(f"[1/{steps}] synth: a 10 s pick-and-place, 2 fixed cameras + 1 wrist camera, 320x240 @ 30 Hz, "
         f"as a ROS2 mcap bag")
     synth = synthesize([cfg], out / "recordings", "ros2-mcap")
@@ -65,19 +65,10 @@ def run_demo(out: Path, *, overwrite: bool = False, log: Callable[[str], None] =
 
     log(f"[4/{steps}] augment: fused cloud per keyframe, perturbed-pose trajectories (<= 30 deg), warped views "
         f"+ masks at 256x256")
-    from dynarend_data.augment.contact import contact_sheet
     from dynarend_data.augment.stage import AugmentConfig, run_augment
-    from dynarend_data.ingest.store import EpisodeReader
-
     aug = run_augment(AugmentConfig(trajectories=1, frames=6), out / "dataset")
     log(f"      {aug.summary()}")
-    for ep_dir in sorted((out / "dataset" / "augment").iterdir()):
-        reader = EpisodeReader(out / "dataset" / "episodes" / ep_dir.name)
-        for kf_dir in sorted(ep_dir.iterdir()):
-            base = reader.rgb(reader.cameras[0], int(kf_dir.name))
-            contact_sheet(kf_dir, out / "contact" / f"{ep_dir.name}_{kf_dir.name}.png", base_rgb=base)
-    report.outputs += [("augment (clouds, warps, masks)", out / "dataset" / "augment"),
-                       ("augment contact sheets (PNG)", out / "contact")]
+    report.outputs.append(("augment (clouds, warps, masks)", out / "dataset" / "augment"))
 
     log(f"[5/{steps}] records: WebDataset shards, one sample per 5th frame (points, target views at t and at the "
         f"next keyframe incl. 2 warped views, action)")
@@ -113,5 +104,12 @@ def run_demo(out: Path, *, overwrite: bool = False, log: Callable[[str], None] =
     png = out / "preview" / "keyframes.png"
     save_png(png, grid(rows))
     report.outputs.append(("keyframe preview (PNG)", png))
+
+    log(f"[8/{steps}] inspect: summaries, frame grids, timelines and contact sheets on one static page")
+    from dynarend_data.inspection.dataset import inspect_dataset
+
+    page = inspect_dataset(out / "dataset", out / "inspect")
+    log(f"      {len(page.images)} images; open {page.index_html}")
+    report.outputs.append(("inspect page (open in a browser)", page.index_html))
     report.seconds = time.perf_counter() - t0
     return report

@@ -1,5 +1,6 @@
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -96,5 +97,10 @@ def test_demo_runs_and_reports(tmp_path):
     png = out / "preview" / "keyframes.png"
     assert png.stat().st_size > 10_000
     assert str(png) in r.stdout
+    page = out / "inspect" / "index.html"
+    assert f"open {page}" in r.stdout
+    refs = re.findall(r'<img src="([^"]+)"', page.read_text())
+    assert len(refs) >= 3 and all((page.parent / ref).is_file() for ref in refs)
+    assert any("/augment/" in ref for ref in refs)
     r = run("demo", "--out", str(out))
     assert r.returncode == 1 and "--overwrite" in r.stderr
