@@ -27,22 +27,10 @@ class ExportReport:
 
 
 def episode_dirs(dataset: Path, episode: str | None) -> list[Path]:
-    """The episode folders of ``dataset`` (only ``episode`` when given); a clear error when there are none."""
-    from dynarend_data.formats import DatasetManifest
-    from dynarend_data.ingest.store import list_episodes
+    """The episode folders of ``dataset`` (only ``episode`` when given); an ExportError when there are none."""
+    from dynarend_data.ingest.store import select_episodes
 
-    dataset = Path(dataset)
-    if not (dataset / DatasetManifest.FILENAME).exists():
-        raise ExportError(f"{dataset}: expected a dataset folder with {DatasetManifest.FILENAME}, found none")
-    eps = list_episodes(dataset)
-    if episode is not None:
-        eps = [e for e in eps if e.name == episode]
-        if not eps:
-            known = ", ".join(e.name for e in list_episodes(dataset)) or "none"
-            raise ExportError(f"{dataset}: no episode {episode!r} (episodes: {known})")
-    if not eps:
-        raise ExportError(f"{dataset}: no episodes (run dynarend ingest first)")
-    return eps
+    return select_episodes(dataset, episode, ExportError)
 
 
 def keyframes_of(episode_dir: Path) -> list[int]:

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dynarend_data.errors import FormatError, IngestError
+from dynarend_data.errors import DynarendError, FormatError, IngestError
 from dynarend_data.formats.common import CameraCalibration
 from dynarend_data.formats.episode import EpisodeCamera, EpisodeManifest, EpisodeRobot, EpisodeSource, StreamSync
 from dynarend_data.ingest.types import CameraInfo, SourceEpisode, SyncedFrame
@@ -675,3 +675,26 @@ def list_episodes(dataset_dir: Path) -> list[Path]:
             if not p.name.startswith(".") and p.is_dir() and (p / EpisodeManifest.FILENAME).is_file()
         )
     return []
+
+
+def select_episodes(dataset_dir: Path, episode: str | None = None,
+                    error: type[DynarendError] = DynarendError) -> list[Path]:
+    """The episode folders of a dataset, or only ``episode``; ``error`` (naming what there is) when none match.
+
+    Raises:
+        error: when ``dataset_dir`` has no ``dataset.json``, no episodes, or no episode called ``episode``.
+    """
+    from dynarend_data.formats import DatasetManifest
+
+    dataset_dir = Path(dataset_dir)
+    if not (dataset_dir / DatasetManifest.FILENAME).exists():
+        raise error(f"{dataset_dir}: expected a dataset folder with {DatasetManifest.FILENAME}, found none")
+    eps = list_episodes(dataset_dir)
+    if episode is not None:
+        chosen = [e for e in eps if e.name == episode]
+        if not chosen:
+            raise error(f"{dataset_dir}: no episode {episode!r} (episodes: {', '.join(e.name for e in eps) or 'none'})")
+        return chosen
+    if not eps:
+        raise error(f"{dataset_dir}: no episodes (run dynarend ingest first)")
+    return eps

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from dynarend_data.errors import DynarendError, FormatError
+from dynarend_data.errors import DynarendError
 from dynarend_data.progress import track
 
 __all__ = ["EpisodeSummary", "InspectReport", "frame_grid", "inspect_dataset", "summarize_episode"]
@@ -184,20 +184,13 @@ def inspect_dataset(
         DynarendError: when ``dataset`` is not a dataset, ``episode`` is unknown, or ``out`` exists.
     """
     from dynarend_data.formats import DatasetManifest
-    from dynarend_data.ingest.store import list_episodes
+    from dynarend_data.ingest.store import select_episodes
     from dynarend_data.inspection.html import write_index
     from dynarend_data.io import atomic_output
 
     dataset, out = Path(dataset), Path(out)
-    if not (dataset / DatasetManifest.FILENAME).exists():
-        raise FormatError(f"{dataset}: expected a dataset folder with {DatasetManifest.FILENAME}, found none")
+    episodes = select_episodes(dataset, episode)
     DatasetManifest.load(dataset / DatasetManifest.FILENAME)
-    episodes = list_episodes(dataset)
-    if episode is not None:
-        episodes = [e for e in episodes if e.name == episode]
-        if not episodes:
-            known = ", ".join(e.name for e in list_episodes(dataset)) or "none"
-            raise DynarendError(f"{dataset}: no episode {episode!r} (episodes: {known})")
     if out.exists() and not overwrite:
         raise DynarendError(f"{out} exists: pass --overwrite or choose another --out")
     with atomic_output(out, overwrite=True, is_dir=True) as tmp:
