@@ -87,14 +87,25 @@ def main() -> None:
     points, colors, K, poses = build_inputs(args.points)
     F = len(poses)
     peer = open3d_render(points, colors, K, poses)
-    t_peer, depth_peer = timed(peer, args.repeats)
-    t_zbuf, ours = timed(
-        lambda: render_points(points, colors, K, poses, splat_radius=0.0, device=args.device), args.repeats
-    )
     t_radii, radii = timed(lambda: point_radii(points), max(1, args.repeats // 2))
-    t_splat, splat = timed(
-        lambda: render_points(points, colors, K, poses, splat_radius=radii, device=args.device), args.repeats
-    )
+    runs: dict[str, Callable[[], Any]] = {
+        "peer": peer,
+        "zbuf": lambda: render_points(points, colors, K, poses, splat_radius=0.0, device=args.device),
+        "splat": lambda: render_points(points, colors, K, poses, splat_radius=radii, device=args.device),
+    }
+    # Interleaved (peer, ours, ours-splat) rounds: on a shared machine the load drifts between blocks of runs, so
+    # each round's ratio compares runs made seconds apart; the medians of times and of per-round ratios are printed.
+    results = {name: fn() for name, fn in runs.items()}  # warm-up
+    times: dict[str, list[float]] = {name: [] for name in runs}
+    for _ in range(args.repeats):
+        for name, fn in runs.items():
+            t0 = time.perf_counter()
+            results[name] = fn()
+            times[name].append(time.perf_counter() - t0)
+    depth_peer, ours, splat = results["peer"], results["zbuf"], results["splat"]
+    t_peer, t_zbuf, t_splat = (statistics.median(times[n]) for n in ("peer", "zbuf", "splat"))
+    r_zbuf = statistics.median(p / o for p, o in zip(times["peer"], times["zbuf"]))
+    r_splat = statistics.median(p / o for p, o in zip(times["peer"], times["splat"]))
 
     both = (depth_peer > 0) & ours.mask
     agree = float((np.abs(depth_peer - ours.depth)[both] < 1e-3).mean())
@@ -102,15 +113,15 @@ def main() -> None:
         f"machine: {platform.machine()} {platform.processor() or ''}, torch threads {torch.get_num_threads()}, "
         f"python {platform.python_version()}, device {args.device}"
     )
-    print(f"inputs: {len(points)} points, {F} poses, {K.width}x{K.height}; median of {args.repeats} runs")
+    print(f"inputs: {len(points)} points, {F} poses, {K.width}x{K.height}; median of {args.repeats} interleaved rounds")
     print(f"open3d project_to_rgbd_image x{F}:   {t_peer * 1e3:7.1f} ms  ({t_peer / F * 1e3:.1f} ms/pose)")
     print(
         f"ours render_points, z-buffer:        {t_zbuf * 1e3:7.1f} ms  ({t_zbuf / F * 1e3:.1f} ms/pose)"
-        f"   ratio open3d/ours {t_peer / t_zbuf:.2f}x"
+        f"   ratio open3d/ours {r_zbuf:.2f}x (median of per-round ratios)"
     )
     print(
         f"ours render_points, splat (radii):   {t_splat * 1e3:7.1f} ms  ({t_splat / F * 1e3:.1f} ms/pose)"
-        f"   ratio open3d/ours {t_peer / t_splat:.2f}x"
+        f"   ratio open3d/ours {r_splat:.2f}x"
     )
     print(f"ours point_radii (once per cloud):   {t_radii * 1e3:7.1f} ms")
     print(
