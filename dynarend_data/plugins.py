@@ -141,6 +141,43 @@ def check_name(kind: str, name: str) -> str:
     return name
 
 
+def plugin_info(kind: str, name: str) -> PluginInfo:
+    """The :class:`PluginInfo` that a lookup of ``name`` uses (a built-in before an entry point of that name)."""
+    check_name(kind, name)
+    return next(p for p in list_plugins(kind) if p.name == name and not p.shadowed)
+
+
+def origin(kind: str, name: str) -> str:
+    """Where plugin ``name`` comes from, with its version (part of the cache key of its outputs)."""
+    from dynarend_data import __version__
+
+    info = plugin_info(kind, name)
+    return f"built-in dynarend-data {__version__}" if info.source == "built-in" else f"{info.source} {info.target}"
+
+
+def parse_plugin_args(items: list[str] | None, what: str = "plugin") -> dict[str, Any]:
+    """Parse ``["k=v", ...]`` (``--generator-arg k=v``) into keyword arguments.
+
+    Each value is read as YAML when that gives a number, bool, null, list or mapping (``3`` -> 3, ``true`` ->
+    True, ``[1, 2]`` -> a list); anything else stays the string as written. Dashes in keys become underscores.
+    """
+    import yaml
+
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or not key.isidentifier():
+            raise ConfigError(f"{what} argument {item!r}: expected KEY=VALUE (e.g. radius=5)")
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            value = raw
+        ok = isinstance(value, (bool, int, float, list, dict)) or (value is None and raw.strip() in ("null", "~"))
+        out[key] = value if ok else raw
+    return out
+
+
 def _import_target(target: str, what: str) -> Any:
     module_name, _, attr = target.partition(":")
     try:

@@ -190,7 +190,21 @@ def add_augment(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trajectories", type=_positive_int, default=4, help="trajectories per keyframe (default 4)")
     p.add_argument("--frames", type=int, default=25, help="poses per trajectory (default 25)")
     p.add_argument("--max-angle", type=float, default=30.0, help="largest azimuth/elevation offset, degrees (30)")
-    p.add_argument("--generator", default="none", help="novel-view generator (default none: warped views as is)")
+    p.add_argument("--generator", default="none",
+                   help="novel-view generator that fills the holes (default none: warped views as is; "
+                        "built-ins opencv-inpaint, diffusers-inpaint, see3d; `dynarend plugins` lists all)")
+    p.add_argument("--generator-arg", action="append", default=[], metavar="KEY=VALUE",
+                   help="argument of the generator, repeatable (e.g. method=ns, model=DIR_OR_HUB_ID)")
+    p.add_argument("--depth", default="none",
+                   help="depth estimator of the completed views (default none: the warped depth; built-ins "
+                        "rendered, depth-anything-v2)")
+    p.add_argument("--depth-arg", action="append", default=[], metavar="KEY=VALUE",
+                   help="argument of the depth estimator, repeatable (e.g. model=DIR_OR_HUB_ID)")
+    p.add_argument("--teacher", default="none",
+                   help="semantic feature teacher of the keyframes' real views (default none; built-ins dinov2, "
+                        "radio)")
+    p.add_argument("--teacher-arg", action="append", default=[], metavar="KEY=VALUE",
+                   help="argument of the feature teacher, repeatable (e.g. model=DIR_OR_HUB_ID)")
     p.add_argument("--resolution", type=int, default=256, help="rendered views are N x N (default 256)")
     p.add_argument("--base-camera", default="random", help="camera each trajectory starts at (default random)")
     p.add_argument("--center", choices=("cloud", "workspace"), default="cloud", help="orbit centre (default cloud)")
@@ -209,6 +223,7 @@ def run_augment(args: argparse.Namespace) -> int:
     from dynarend_data.augment.stage import AugmentConfig
     from dynarend_data.augment.stage import run_augment as augment
     from dynarend_data.errors import ConfigError
+    from dynarend_data.plugins import parse_plugin_args
 
     try:
         cfg = AugmentConfig(
@@ -216,6 +231,9 @@ def run_augment(args: argparse.Namespace) -> int:
             generator=args.generator, resolution=args.resolution, base_camera=args.base_camera, center=args.center,
             voxel_size=args.voxel_size or None, layout=args.layout, seed=args.seed, on_error=args.on_error,
             device=args.device,
+            generator_args=parse_plugin_args(args.generator_arg, "--generator-arg"),
+            depth=args.depth, depth_args=parse_plugin_args(args.depth_arg, "--depth-arg"),
+            teacher=args.teacher, teacher_args=parse_plugin_args(args.teacher_arg, "--teacher-arg"),
         )
     except ValueError as err:
         raise ConfigError(f"augment options: {err}") from err

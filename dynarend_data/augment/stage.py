@@ -9,12 +9,21 @@ Every trajectory is written into a temporary folder and renamed when complete, w
 the warp config hash) written last; a rerun skips trajectories whose ``poses.json`` has the same config hash, so an
 interrupted run resumes. The rendered views use the base camera's intrinsics without distortion, resized (short
 edge) and centre-cropped to ``resolution`` x ``resolution``, as the paper's real-data pre-processing does.
+
+Then the plugins (``docs/plugins.md``) complete every trajectory: a novel-view generator writes
+``generated/<generator>/rgb/NN.png``, a depth estimator ``depth/<estimator>/NN.png`` (+ ``confidence/NN.png``), and
+a feature teacher ``augment/<episode>/<keyframe:06d>/features/<teacher>_<camera>.npy`` for the real views at the
+keyframe. Each output is cached by content: its key hashes the plugin's name, arguments and origin with the bytes of
+its inputs (the warped views, the reference image, the generated views), is recorded in ``poses.json`` ``outputs``
+(``features/<teacher>.json`` for features), and a rerun whose key matches skips the work.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
 import hashlib
+import json
+import re
 import shutil
 import tempfile
 import zlib
@@ -29,11 +38,13 @@ from pydantic import Field, field_validator
 from dynarend_data import __version__
 from dynarend_data.errors import AugmentError, DynarendError
 from dynarend_data.formats import AugmentTrajectory, CameraCalibration, DatasetManifest, KeyframesManifest, StageRecord
+from dynarend_data.formats.augment import GeneratedOutput
 from dynarend_data.formats.base import Frozen, config_hash
 from dynarend_data.geometry.pointcloud import Workspace
 from dynarend_data.progress import track
 
-GENERATORS = ("none",)
+_PLUGIN_FIELDS = {"generator", "generator_args", "depth", "depth_args", "teacher", "teacher_args"}
+_FOLDER_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
 class AugmentConfig(Frozen):
@@ -54,21 +65,52 @@ class AugmentConfig(Frozen):
     drop_flying: bool = Field(True, description="drop depth-edge flying pixels before fusion (GEN3C's test)")
     outlier_removal: tuple[int, float] | None = Field(None, description="(neighbours, std ratio) or None")
     layout: Literal["default", "see3d"] = Field("default", description="see3d also writes See3D's input layout")
-    generator: str = Field("none", description="novel-view generator that completes the warped views")
+    generator: str = Field("none", description="novel-view generator that completes the warped views (none: as is)")
+    generator_args: dict[str, Any] = Field(default_factory=dict, description="keyword arguments of the generator")
+    depth: str | None = Field(None, description="depth estimator of the completed views (None/'none': warped depth)")
+    depth_args: dict[str, Any] = Field(default_factory=dict, description="keyword arguments of the depth estimator")
+    teacher: str = Field("none", description="semantic feature teacher of the keyframe's real views (none: off)")
+    teacher_args: dict[str, Any] = Field(default_factory=dict, description="keyword arguments of the teacher")
     seed: int = 0
     on_error: Literal["raise", "skip"] = Field("raise", description="skip: record a failing keyframe and go on")
     device: str = Field("cpu", description="torch device of the splat renderer")
 
-    @field_validator("generator")
+    @field_validator("generator", "teacher")
     @classmethod
-    def _known_generator(cls, v: str) -> str:
-        if v not in GENERATORS:
-            raise ValueError(f"unknown generator {v!r}; available: {', '.join(GENERATORS)}")
+    def _known_plugin(cls, v: str, info: Any) -> str:
+        return _check_plugin("generator" if info.field_name == "generator" else "feature", v)
+
+    @field_validator("depth")
+    @classmethod
+    def _known_depth(cls, v: str | None) -> str | None:
+        return None if v in (None, "", "none") else _check_plugin("depth", str(v))
+
+    @field_validator("generator_args", "depth_args", "teacher_args")
+    @classmethod
+    def _json_args(cls, v: dict[str, Any], info: Any) -> dict[str, Any]:
+        try:
+            json.dumps(v, allow_nan=False)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{info.field_name}: values must be JSON-like (str, number, bool, list, dict): {err}") \
+                from err
         return v
 
     def warp_hash(self) -> str:
-        """Hash of everything that changes the warped views (not on_error/device)."""
-        return config_hash(self.model_dump(mode="json", exclude={"on_error", "device"}))
+        """Hash of everything that changes the warped views (not on_error/device, not the plugins)."""
+        return config_hash(self.model_dump(mode="json", exclude={"on_error", "device", *_PLUGIN_FIELDS}))
+
+
+def _check_plugin(kind: str, name: str) -> str:
+    from dynarend_data.errors import PluginNotFoundError
+    from dynarend_data.plugins import check_name
+
+    try:
+        check_name(kind, name)
+    except PluginNotFoundError as err:
+        raise ValueError(str(err)) from err
+    if not _FOLDER_NAME_RE.fullmatch(name):
+        raise ValueError(f"plugin name {name!r} cannot name an output folder (letters, digits, . _ -)")
+    return name
 
 
 @dataclass
@@ -81,12 +123,24 @@ class AugmentReport:
     keyframes: int = 0
     failures: list[str] = field(default_factory=list)
     mask_coverage: list[float] = field(default_factory=list)
+    generated: int = 0
+    generated_cached: int = 0
+    depth_estimated: int = 0
+    depth_cached: int = 0
+    features_written: int = 0
+    features_cached: int = 0
 
     def summary(self) -> str:
         """One line for people."""
         cov = f", mask coverage median {np.median(self.mask_coverage):.2f}" if self.mask_coverage else ""
+        plug = ""
+        for what, done, cached in (("generated", self.generated, self.generated_cached),
+                                   ("depth estimated", self.depth_estimated, self.depth_cached),
+                                   ("features", self.features_written, self.features_cached)):
+            if done or cached:
+                plug += f"; {what}: {done} new, {cached} cached"
         return (f"{self.keyframes} keyframes: {self.written} trajectories written, {self.skipped_done} already done"
-                f", {len(self.failures)} keyframes failed{cov}")
+                f", {len(self.failures)} keyframes failed{cov}{plug}")
 
 
 def trajectory_dir(dataset: Path, episode: str, keyframe: int, trajectory: int) -> Path:
@@ -135,11 +189,13 @@ def run_augment(
         work += [(ep_dir, k) for k in KeyframesManifest.load(kf_path).keyframes]
     whash = cfg.warp_hash()
     readers: dict[Path, Any] = {}
+    plugins = _Plugins(cfg)
     for ep_dir, k in track(work, "augmenting keyframes"):
         reader = readers.setdefault(ep_dir, EpisodeReader(ep_dir))
         report.keyframes += 1
         try:
             _augment_keyframe(cfg, dataset, reader, k, whash, report)
+            _complete_keyframe(cfg, plugins, dataset, reader, k, report)
         except AugmentError as err:
             msg = f"episode {reader.id} keyframe {k}: {err}"
             if cfg.on_error == "raise":
@@ -162,7 +218,7 @@ def _augment_keyframe(
 ) -> None:
     from dynarend_data.geometry.orbit import choose_base_camera, orbit_center, perturbed_trajectory
     from dynarend_data.geometry.pointcloud import PointCloud, fuse_episode_frame
-    from dynarend_data.geometry.splat import render_points
+    from dynarend_data.geometry.splat import point_radii, render_points
 
     kf_dir = trajectory_dir(dataset, reader.id, k, 0).parent
     todo = []
@@ -193,13 +249,15 @@ def _augment_keyframe(
     cameras = with_depth if cfg.base_camera != "random" or not fixed else fixed
     lo, hi = cfg.workspace.lower, cfg.workspace.upper
     center = orbit_center(cfg.center, points=cloud.points, bounds=np.stack([lo, hi]))
+    # "auto" radii depend on the cloud only: computed once per keyframe, shared by its trajectories
+    radii = point_radii(cloud.points) if cfg.splat_radius == "auto" else cfg.splat_radius
     for t in todo:
         rng = _rng(cfg.seed, reader.id, k, t)
         base = choose_base_camera(cameras, rng, cfg.base_camera)
         K_r, crop = _render_intrinsics(reader, base, cfg.resolution)
         traj = perturbed_trajectory(reader.T_base_cam(base, k), center, rng=rng, max_angle_deg=cfg.max_angle_deg,
                                     frames=cfg.frames)
-        res = render_points(cloud.points, cloud.colors, K_r, traj.poses, splat_radius=cfg.splat_radius,
+        res = render_points(cloud.points, cloud.colors, K_r, traj.poses, splat_radius=radii,
                             device=cfg.device, max_radius_px=cfg.max_splat_px)
         if not np.isfinite(res.depth).all():  # pragma: no cover - the renderer guarantees it
             raise AugmentError("the renderer produced non-finite depth")
@@ -234,11 +292,267 @@ def _write_trajectory(out: Path, res: Any, cfg: AugmentConfig, reader: Any, base
         _save_png(out / "warp" / "mask" / f"{n:02d}.png", (res.mask[n] * 255).astype(np.uint8))
     if cfg.layout == "see3d":
         # See3D's inference reads a reference view plus warp_NN.png with same-named mask_NN.png (white = valid)
-        ref = reader.rgb(base, k)
-        K = reader.intrinsics(base)
-        if K.is_distorted:
-            ref, _ = K.undistort_image(ref)
-        _save_png(out / "see3d" / "ref.png", crop.apply(ref, "area"))
+        _save_png(out / "see3d" / "ref.png", _reference_image(reader, base, k, crop))
         for n in range(res.rgb.shape[0]):
             _save_png(out / "see3d" / f"warp_{n:02d}.png", res.rgb[n])
             _save_png(out / "see3d" / f"mask_{n:02d}.png", (res.mask[n] * 255).astype(np.uint8))
+
+
+def _reference_image(reader: Any, cam: str, k: int, crop: Any) -> np.ndarray:
+    """The real image of ``cam`` at frame ``k``, undistorted, resized and cropped as the rendered views are."""
+    ref = reader.rgb(cam, k)
+    K = reader.intrinsics(cam)
+    if K.is_distorted:
+        ref, _ = K.undistort_image(ref)
+    return np.ascontiguousarray(crop.apply(ref, "area"))
+
+
+# ------------------------------------------------------------------------------------------------ plugins
+
+
+class _Plugins:
+    """The configured plugins, built on first use (a fully cached rerun loads no model)."""
+
+    def __init__(self, cfg: AugmentConfig) -> None:
+        self.cfg = cfg
+        self._made: dict[str, Any] = {}
+        self._keys: dict[str, str] = {}
+
+    def _args(self, kind: str, args: dict[str, Any], fn: Any) -> dict[str, Any]:
+        import inspect
+
+        out = dict(args)
+        try:
+            params = inspect.signature(fn).parameters
+        except (TypeError, ValueError):  # pragma: no cover
+            params = {}  # type: ignore[assignment]
+        if "device" in params and "device" not in out:
+            out["device"] = self.cfg.device  # plugins run where the renderer does unless told otherwise
+        if "seed" in params and "seed" not in out and kind == "generator":
+            out["seed"] = self.cfg.seed
+        return out
+
+    def _spec(self, kind: str) -> tuple[str | None, dict[str, Any]]:
+        c = self.cfg
+        return {"generator": (c.generator, c.generator_args), "depth": (c.depth, c.depth_args),
+                "feature": (c.teacher, c.teacher_args)}[kind]
+
+    def get(self, kind: str) -> Any:
+        """The plugin of ``kind`` (built with its arguments on the first call)."""
+        from dynarend_data.plugins import create, factory
+
+        if kind not in self._made:
+            name, args = self._spec(kind)
+            assert name is not None
+            self._made[kind] = create(kind, name, **self._args(kind, args, factory(kind, name)))
+        return self._made[kind]
+
+    def key(self, kind: str) -> str:
+        """Hash of what the plugin is (name, origin and version, arguments as configured); no model is loaded."""
+        from dynarend_data.plugins import origin
+
+        if kind not in self._keys:
+            name, args = self._spec(kind)
+            assert name is not None
+            self._keys[kind] = config_hash({"plugin": name, "origin": origin(kind, name), "args": args,
+                                            "device": self.cfg.device if "device" not in args else None})
+        return self._keys[kind]
+
+
+def _digest(paths: list[Path], *arrays: np.ndarray) -> str:
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    for a in arrays:
+        h.update(str((a.shape, a.dtype.str)).encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def _frame_files(folder: Path, F: int) -> list[Path]:
+    return [folder / f"{n:02d}.png" for n in range(F)]
+
+
+def _output_done(meta: AugmentTrajectory, traj: Path, folder: str, key: str, F: int, sub: str = "") -> bool:
+    out = next((o for o in meta.outputs if o.folder == folder), None)
+    if out is None or out.config_hash != key:
+        return False
+    return all(p.exists() for p in _frame_files(traj / folder / sub, F))
+
+
+def _publish(tmp: Path, final: Path) -> None:
+    """Replace ``final`` by the finished ``tmp`` folder."""
+    if final.exists():
+        shutil.rmtree(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp.rename(final)
+
+
+def _record_output(meta: AugmentTrajectory, traj: Path, plugin: str, folder: str, key: str) -> AugmentTrajectory:
+    """``poses.json`` with this output first (the default a reader picks), any older run of the folder dropped."""
+    outs = [GeneratedOutput(plugin=plugin, config_hash=key, folder=folder),
+            *(o for o in meta.outputs if o.folder != folder)]
+    meta = meta.model_copy(update={"outputs": outs})
+    meta.save(traj / AugmentTrajectory.FILENAME)
+    return meta
+
+
+def _run_plugin(what: str, fn: Callable[[], Any]) -> Any:
+    """Run a plugin call; an unexpected exception becomes an :class:`AugmentError` naming the plugin."""
+    try:
+        return fn()
+    except DynarendError:
+        raise
+    except Exception as err:
+        raise AugmentError(f"{what} failed: {type(err).__name__}: {err}") from err
+
+
+def _complete_keyframe(cfg: AugmentConfig, plugins: _Plugins, dataset: Path, reader: Any, k: int,
+                       report: AugmentReport) -> None:
+    """Run the generator and the depth estimator on every trajectory of keyframe ``k``, the teacher on its views."""
+    if cfg.generator != "none" or cfg.depth is not None:
+        for t in range(cfg.trajectories):
+            traj = trajectory_dir(dataset, reader.id, k, t)
+            if (traj / AugmentTrajectory.FILENAME).exists():
+                _complete_trajectory(cfg, plugins, traj, reader, k, report)
+    if cfg.teacher != "none":
+        _keyframe_features(cfg, plugins, trajectory_dir(dataset, reader.id, k, 0).parent, reader, k, report)
+
+
+def _complete_trajectory(cfg: AugmentConfig, plugins: _Plugins, traj: Path, reader: Any, k: int,
+                         report: AugmentReport) -> None:
+    from dynarend_data.augment.depth.base import as_estimate
+    from dynarend_data.augment.generators.base import WarpedTrajectory, read_image
+    from dynarend_data.ingest.decode import metres_to_uint16
+
+    meta = AugmentTrajectory.load(traj / AugmentTrajectory.FILENAME)
+    F = len(meta.poses)
+    warp_files = [p for sub in ("rgb", "depth", "mask") for p in _frame_files(traj / "warp" / sub, F)]
+    warp_digest = _digest(warp_files)
+    warped: WarpedTrajectory | None = None
+    images_digest = warp_digest
+    gen_folder: str | None = None
+    if cfg.generator != "none":
+        gen_folder = f"generated/{cfg.generator}"
+        _, crop = _render_intrinsics(reader, meta.base_camera, cfg.resolution)
+        reference = _reference_image(reader, meta.base_camera, k, crop)
+        gkey = config_hash({"plugin": plugins.key("generator"), "warp": warp_digest,
+                            "reference": _digest([], reference)})
+        images_digest = gkey
+        if _output_done(meta, traj, gen_folder, gkey, F, "rgb"):
+            report.generated_cached += 1
+        else:
+            gen = plugins.get("generator")
+            warped = WarpedTrajectory.load(traj)
+            what = f"generator {cfg.generator!r} on {traj}"
+            rgb = np.asarray(_run_plugin(what, lambda: gen.generate(reference, warped)))
+            if rgb.shape != warped.rgb.shape or rgb.dtype != np.uint8:
+                raise AugmentError(f"{what}: expected {warped.rgb.shape} uint8 views, found {rgb.shape} {rgb.dtype}")
+            tmp = Path(tempfile.mkdtemp(prefix=f".{cfg.generator}.", suffix=".partial", dir=traj))
+            try:
+                for n in range(F):
+                    _save_png(tmp / "rgb" / f"{n:02d}.png", rgb[n])
+                _write_provenance(tmp, "generator", cfg.generator, cfg.generator_args, gen, gkey,
+                                  {"warp": warp_digest})
+                _publish(tmp, traj / gen_folder)
+            finally:
+                shutil.rmtree(tmp, ignore_errors=True)
+            meta = _record_output(meta, traj, cfg.generator, gen_folder, gkey)
+            report.generated += 1
+    if cfg.depth is None:
+        return
+    dep_folder = f"depth/{cfg.depth}"
+    dkey = config_hash({"plugin": plugins.key("depth"), "images": images_digest, "warp": warp_digest})
+    if _output_done(meta, traj, dep_folder, dkey, F):
+        report.depth_cached += 1
+        return
+    est = plugins.get("depth")
+    warped = warped or WarpedTrajectory.load(traj)
+    if gen_folder is not None:
+        images = np.stack([read_image(p, "rgb") for p in _frame_files(traj / gen_folder / "rgb", F)])
+    else:
+        images = warped.rgb
+    what = f"depth estimator {cfg.depth!r} on {traj}"
+    result = as_estimate(_run_plugin(what, lambda: est.estimate(images, warped.depth, warped.mask)),
+                         warped.depth.shape, what)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{cfg.depth}.", suffix=".partial", dir=traj))
+    try:
+        for n in range(F):
+            _save_png(tmp / f"{n:02d}.png", metres_to_uint16(result.depth[n]))
+            if result.confidence is not None:
+                _save_png(tmp / "confidence" / f"{n:02d}.png",
+                          np.round(result.confidence[n] * 255).astype(np.uint8))
+        _write_provenance(tmp, "depth", cfg.depth, cfg.depth_args, est, dkey,
+                          {"warp": warp_digest, "images": images_digest, "images_from": gen_folder or "warp/rgb"})
+        _publish(tmp, traj / dep_folder)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    _record_output(meta, traj, cfg.depth, dep_folder, dkey)
+    report.depth_estimated += 1
+
+
+def _write_provenance(folder: Path, kind: str, name: str, args: dict[str, Any], plugin: Any, key: str,
+                      inputs: dict[str, Any]) -> None:
+    """``config.json`` beside a plugin's outputs: what made them (for people; the cache key is in poses.json)."""
+    from dynarend_data.io import atomic_write_text
+    from dynarend_data.plugins import origin
+
+    cfg_fn = getattr(plugin, "config", None)
+    try:
+        resolved = cfg_fn() if callable(cfg_fn) else {}
+        json.dumps(resolved)
+    except (TypeError, ValueError):
+        resolved = {"unserialisable": repr(resolved)}
+    doc = {"plugin": name, "kind": kind, "origin": origin(kind, name), "args": args, "config": resolved,
+           "key": key, "inputs": inputs}
+    atomic_write_text(folder / "config.json", json.dumps(doc, indent=2, sort_keys=True) + "\n")
+
+
+def _feature_name(teacher: str, camera: str) -> str:
+    """``<teacher>_<camera>``, lower-cased, anything outside ``[a-z0-9_-]`` as ``-`` (records' rule)."""
+    return re.sub(r"[^a-z0-9_\-]", "-", f"{teacher}_{camera}".lower())
+
+
+def _keyframe_features(cfg: AugmentConfig, plugins: _Plugins, kf_dir: Path, reader: Any, k: int,
+                       report: AugmentReport) -> None:
+    """Teacher features of the real views at keyframe ``k``: ``features/<teacher>_<camera>.npy`` ``(h, w, C)``."""
+    from dynarend_data.io import atomic_write_text
+
+    cams = list(reader.cameras)
+    crops = {c: _render_intrinsics(reader, c, cfg.resolution)[1] for c in cams}
+    images = np.stack([_reference_image(reader, c, k, crops[c]) for c in cams])
+    key = config_hash({"plugin": plugins.key("feature"), "images": _digest([], images), "cameras": cams})
+    folder = kf_dir / "features"
+    marker = folder / f"{_feature_name(cfg.teacher, '').rstrip('_')}.json"
+    names = [_feature_name(cfg.teacher, c) for c in cams]
+    if len(set(names)) != len(names):
+        raise AugmentError(f"teacher {cfg.teacher!r}: cameras {cams} give clashing feature names {names}")
+    if marker.exists():
+        try:
+            done = json.loads(marker.read_text()).get("key") == key
+        except (OSError, ValueError):
+            done = False
+        if done and all((folder / f"{n}.npy").exists() for n in names):
+            report.features_cached += 1
+            return
+    teacher = plugins.get("feature")
+    what = f"teacher {cfg.teacher!r} on keyframe {k} of {reader.id}"
+    feats = np.asarray(_run_plugin(what, lambda: teacher.features(images)))
+    if feats.ndim != 4 or feats.shape[0] != len(cams) or feats.dtype not in (np.float16, np.float32):
+        raise AugmentError(f"{what}: expected ({len(cams)}, h, w, C) float16 features, found {feats.shape} "
+                           f"{feats.dtype}")
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, arr in zip(names, feats):
+        tmp = folder / f".{name}.npy.tmp"
+        with open(tmp, "wb") as fh:
+            np.save(fh, np.ascontiguousarray(arr.astype(np.float16)), allow_pickle=False)
+        tmp.replace(folder / f"{name}.npy")
+    cfg_fn = getattr(teacher, "config", None)
+    from dynarend_data.plugins import origin
+
+    doc = {"plugin": cfg.teacher, "origin": origin("feature", cfg.teacher), "args": cfg.teacher_args, "key": key,
+           "config": cfg_fn() if callable(cfg_fn) else {}, "cameras": dict(zip(names, cams)),
+           "shape": list(feats.shape[1:]), "resolution": cfg.resolution}
+    atomic_write_text(marker, json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    report.features_written += 1
