@@ -17,6 +17,7 @@ from dynarend_cli import (
     cmd_plugins,
     cmd_records,
     cmd_run,
+    cmd_train,
     cmd_validate,
     commands,
 )
@@ -44,6 +45,10 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callab
                cmd_export.run_export),
     "plugins": ("list the registered novel-view generators, depth estimators, feature teachers, language encoders",
                 cmd_plugins.add_plugins, cmd_plugins.run_plugins),
+    "train": ("train the DynaRend triplane model on records: pretraining (masked rendering) or action finetuning",
+              cmd_train.add_train, cmd_train.run_train),
+    "eval": ("rendering metrics on held-out views and action metrics on held-out samples of a training run",
+             cmd_train.add_eval, cmd_train.run_eval),
 }
 
 

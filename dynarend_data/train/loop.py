@@ -1,0 +1,462 @@
+"""The training loop: ``train(job, records, run)`` for both phases, single process or DDP under ``torchrun``.
+
+Per step: a batch from :class:`~dynarend_data.train.data.BatchStream`, language tokens from the language encoder
+plugin (cached per instruction), the forward pass of the phase (bf16 autocast on CUDA), the weighted losses,
+backward, gradient clipping, AdamW, the cosine schedule. Model randomness (mask, ray samples) comes from a generator
+seeded by ``(seed, step, rank)``, data randomness from ``(seed, epoch, sample)``: a resumed run repeats the
+uninterrupted one exactly on CPU.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812 - the usual name
+
+from dynarend_data.errors import DynarendError, RecordsError, TrainError
+from dynarend_data.formats.train import TrainJob
+from dynarend_data.model.action import heatmap_targets, translation_ce
+from dynarend_data.model.config import ModelConfig
+from dynarend_data.model.dynarend import DynaRend, parameter_counts
+from dynarend_data.model.losses import abs_rel, masked_mse, psnr, silog
+from dynarend_data.records.reader import RecordsDataset
+from dynarend_data.train.checkpoint import (
+    find_checkpoint,
+    load_model_weights,
+    load_optimizer,
+    read_state,
+    save_checkpoint,
+)
+from dynarend_data.train.data import FIELDS, BatchStream, PrepConfig
+from dynarend_data.train.eval import EvalResult, evaluate
+
+__all__ = ["ENCODER_FIELDS", "Language", "MetricsLog", "TrainReport", "build_model", "compute_losses", "lr_at",
+           "open_records", "split_positions", "train"]
+
+#: Model fields that define the encoder's weights: a finetune's ``init_from`` must agree on them.
+ENCODER_FIELDS = ("workspace_min", "workspace_max", "grid", "point_hidden", "width", "heads", "recon_layers",
+                  "pred_layers", "mlp_ratio", "qk_norm", "language", "language_model", "language_dim",
+                  "language_max_tokens")
+
+
+@dataclass
+class TrainReport:
+    """What a run did: steps, time, the last logged metrics, the final evaluation, parameter counts."""
+
+    run: Path
+    steps: int
+    seconds: float
+    final: dict[str, float] = field(default_factory=dict)
+    eval: dict[str, float] = field(default_factory=dict)
+    parameters: dict[str, int] = field(default_factory=dict)
+    checkpoint: Path | None = None
+
+
+class Language:
+    """The language encoder plugin with a per-instruction cache; ``__call__(texts) -> (tokens, valid)`` on device."""
+
+    def __init__(self, cfg: ModelConfig, device: torch.device) -> None:
+        from dynarend_data.plugins import get_language_encoder
+
+        kw: dict[str, Any] = {"max_tokens": cfg.language_max_tokens}
+        if cfg.language == "hashing":
+            kw["dim"] = cfg.language_dim
+        elif cfg.language_model is not None:
+            kw["model"] = cfg.language_model
+        self.encoder = get_language_encoder(cfg.language, **kw)
+        self.dim = int(self.encoder.dim)
+        self.device = device
+        self._cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def __call__(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Tokens ``(B, L, dim)`` and mask ``(B, L)`` of ``texts``."""
+        new = sorted({t for t in texts if t not in self._cache})
+        if new:
+            tok, valid = self.encoder.encode(new)
+            for i, t in enumerate(new):
+                self._cache[t] = (tok[i].float().cpu(), valid[i].bool().cpu())
+        tok = torch.stack([self._cache[t][0] for t in texts]).to(self.device)
+        valid = torch.stack([self._cache[t][1] for t in texts]).to(self.device)
+        return tok, valid
+
+
+class MetricsLog:
+    """Append metric lines to ``metrics.jsonl`` (and TensorBoard scalars when ``tensorboard`` is installed)."""
+
+    def __init__(self, run: Path, *, enabled: bool = True) -> None:
+        self.path = Path(run) / "metrics.jsonl"
+        self.enabled = enabled
+        self.tb: Any = None
+        if enabled:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.tb = SummaryWriter(str(Path(run) / "tb"))
+            except ImportError:
+                self.tb = None
+
+    def truncate_after(self, step: int) -> None:
+        """Drop lines past ``step`` (a resumed run rewrites them)."""
+        if not self.enabled or not self.path.is_file():
+            return
+        keep = [ln for ln in self.path.read_text(encoding="utf-8").splitlines()
+                if ln.strip() and json.loads(ln).get("step", 0) <= step]
+        self.path.write_text("".join(ln + "\n" for ln in keep), encoding="utf-8")
+
+    def write(self, record: dict[str, Any]) -> None:
+        """Append one line: ``step``, ``split`` (train | eval) and the metrics."""
+        if not self.enabled:
+            return
+        with open(self.path, "a", encoding="utf-8") as fh:
+            fh.write(json.dumps(record, sort_keys=True) + "\n")
+        if self.tb is not None:
+            for k, v in record.items():
+                if isinstance(v, (int, float)) and k not in ("step", "epoch"):
+                    self.tb.add_scalar(f"{record.get('split', 'train')}/{k}", v, record["step"])
+
+    def close(self) -> None:
+        """Flush TensorBoard."""
+        if self.tb is not None:
+            self.tb.close()
+
+
+def lr_at(step: int, *, lr: float, min_lr: float, warmup: int, total: int) -> float:
+    """Learning rate of (1-based) ``step``: linear warm-up to ``lr``, then cosine decay to ``min_lr`` at ``total``."""
+    if warmup and step <= warmup:
+        return lr * step / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return min_lr + 0.5 * (lr - min_lr) * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+def open_records(records: Path) -> RecordsDataset:
+    """The records reader for training (numpy, depth in metres), with errors as TrainError naming the folder."""
+    try:
+        return RecordsDataset(records, shuffle=True, decode="numpy", depth="metres", fields=None)
+    except RecordsError as err:
+        raise TrainError(f"records {records}: {err}") from err
+
+
+def split_positions(n: int, holdout_every: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(train, held_out)`` records indices: ``g % holdout_every == holdout_every - 1`` is held out."""
+    g = np.arange(n)
+    if holdout_every <= 0:
+        return g, g[:0]
+    held = g % holdout_every == holdout_every - 1
+    return g[~held], g[held]
+
+
+def _first_sample(ds: RecordsDataset) -> dict[str, Any]:
+    for s in ds.iter_positions([0]):
+        return s
+    raise TrainError(f"{ds.root}: the records hold no sample")
+
+
+def build_model(job: TrainJob, ds: RecordsDataset | None, device: torch.device) -> tuple[DynaRend, Language]:
+    """The model of ``job`` (semantic head sized from the records' teacher features) and its language encoder."""
+    cfg = job.model_cfg()
+    if ds is not None and job.train.phase == "pretrain":
+        s = _first_sample(ds)
+        feats = sorted(k for k in s if k.startswith("k.features."))
+        if feats and cfg.semantic_dim == 0:
+            cfg = cfg.model_copy(update={"semantic_dim": int(np.asarray(s[feats[0]]).shape[-1])})
+    lang = Language(cfg, device)
+    return DynaRend(cfg, language_dim=lang.dim).to(device), lang
+
+
+def compute_losses(model: DynaRend, out: dict[str, Any], batch: dict[str, Any], job: TrainJob,
+                   phase: str) -> tuple[torch.Tensor, dict[str, float]]:
+    """The weighted loss of a phase and its terms (floats, for logging)."""
+    tc = job.train
+    w = tc.losses
+    terms: dict[str, float] = {}
+    if phase == "pretrain":
+        total = torch.zeros((), device=batch["points"].device)
+        for branch, name, lam in (("t", "recon", w.recon), ("k", "pred", w.pred)):
+            valid = batch[f"{branch}_valid"]
+            branch_loss = torch.zeros_like(total)
+            coarse, fine = out[branch]
+            for pname, o, lp in (("coarse", coarse, w.coarse), ("fine", fine, 1.0)):
+                if o is None:
+                    continue
+                l_rgb = masked_mse(o.rgb, batch[f"{branch}_rgb"], valid)
+                l_depth = silog(o.depth, batch[f"{branch}_depth"], valid, variance_focus=tc.silog_variance_focus,
+                                scale=tc.silog_scale)
+                loss = w.rgb * l_rgb + w.depth * l_depth
+                if o.semantic is not None and f"{branch}_sem" in batch:
+                    l_sem = masked_mse(o.semantic, batch[f"{branch}_sem"].float(), batch[f"{branch}_sem_valid"])
+                    loss = loss + w.sem * l_sem
+                    terms[f"{name}_sem_{pname}"] = float(l_sem.detach())
+                branch_loss = branch_loss + lp * loss
+                terms[f"{name}_rgb_{pname}"] = float(l_rgb.detach())
+                terms[f"{name}_depth_{pname}"] = float(l_depth.detach())
+            last = fine if fine is not None else coarse
+            terms[f"psnr_{branch}"] = psnr(last.rgb.detach(), batch[f"{branch}_rgb"], valid)
+            terms[f"absrel_{branch}"] = abs_rel(last.depth.detach(), batch[f"{branch}_depth"], valid)
+            terms[name] = float(branch_loss.detach())
+            total = total + lam * branch_loss
+        return total, terms
+    cfg = model.cfg
+    tgt = heatmap_targets(batch["action_pos"], model.lo, model.hi, cfg.heatmap_res, cfg.heatmap_sigma)
+    l_trans = translation_ce(out["heatmaps"], tgt)
+    rot = out["rot"].float()
+    l_rot = F.cross_entropy(rot.reshape(-1, rot.shape[-1]), batch["rot_bins"].reshape(-1))
+    l_grip = F.cross_entropy(out["grip"].float(), batch["gripper"])
+    total = w.trans * l_trans + w.rot * l_rot + w.gripper * l_grip
+    with torch.no_grad():
+        from dynarend_data.model.action import ActionDecoder
+
+        pos = ActionDecoder.decode_position(out["heatmaps"].detach(), model.lo, model.hi)
+        terms["trans_err_m"] = float((pos - batch["action_pos"]).norm(dim=-1).mean())
+        terms["rot_acc"] = float((rot.argmax(-1) == batch["rot_bins"]).all(dim=-1).float().mean())
+        terms["gripper_acc"] = float((out["grip"].argmax(-1) == batch["gripper"]).float().mean())
+    terms |= {"trans_ce": float(l_trans.detach()), "rot_ce": float(l_rot.detach()),
+              "gripper_ce": float(l_grip.detach())}
+    return total, terms
+
+
+def _optimizer(model: DynaRend, phase: str, tc: Any) -> torch.optim.Optimizer:
+    params = model.phase_parameters(phase)
+    for n, p in model.named_parameters():
+        p.requires_grad_(n in params)
+    if phase == "pretrain" and model.cfg.mask_ratio == 0:
+        model.masker.mask_token.requires_grad_(False)
+    decay: list[torch.nn.Parameter] = []
+    no_decay: list[torch.nn.Parameter] = []
+    for n, p in params.items():
+        if not p.requires_grad:
+            continue
+        (no_decay if p.ndim < 2 or "embed" in n or "mask_token" in n else decay).append(p)
+    groups = [{"params": decay, "weight_decay": tc.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    return torch.optim.AdamW(groups, lr=tc.lr, betas=tc.betas)
+
+
+def _device(tc: Any, local_rank: int) -> torch.device:
+    if tc.device == "cuda" or (tc.device == "auto" and torch.cuda.is_available()):
+        if not torch.cuda.is_available():
+            raise TrainError("train.device: 'cuda' asked for, but torch sees no CUDA device")
+        return torch.device("cuda", local_rank)
+    return torch.device("cpu")
+
+
+def _to(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+def _prep(job: TrainJob, cfg: ModelConfig, semantic: bool) -> PrepConfig:
+    tc = job.train
+    return PrepConfig(lo=cfg.workspace_min, hi=cfg.workspace_max, phase=tc.phase, rays_per_view=tc.rays_per_view,
+                      augment=tc.augment, aug_translation=tc.aug_translation, aug_rotation_deg=tc.aug_rotation_deg,
+                      rotation_bin_deg=cfg.rotation_bin_deg, seed=tc.seed, semantic=semantic)
+
+
+def _check_init(src: dict[str, Any], cfg: ModelConfig, where: Path) -> None:
+    theirs = src.get("model_config", {})
+    mine = cfg.model_dump(mode="json")
+    for f in ENCODER_FIELDS:
+        if f in theirs and theirs[f] != mine[f]:
+            raise TrainError(f"{where}: incompatible checkpoint: field 'model.{f}' is {theirs[f]!r} there, "
+                             f"{mine[f]!r} in this config")
+
+
+def train(job: TrainJob, records: Path, run: Path, *, steps: int | None = None, resume: bool = False,
+          overwrite: bool = False, stop_after: int | None = None,
+          log: Callable[[str], None] = print) -> TrainReport:
+    """Train ``job`` on ``records`` into the run folder ``run`` (see the module docstring).
+
+    Args:
+        job: the configuration.
+        records: a records folder (``dynarend records``; ``input = points``).
+        run: the run folder: ``config.json``, ``run.json``, ``metrics.jsonl``, ``checkpoints/``, ``tb/``.
+        steps: override ``job.train.steps``.
+        stop_after: stop (with a checkpoint) after this many steps of this call, as an interrupted run would;
+            the schedule still runs to ``steps``.
+        resume: continue from the newest checkpoint in ``run`` (the config must match but for ``steps``).
+        overwrite: start afresh in a run folder that has checkpoints.
+        log: progress lines (rank 0).
+
+    Raises:
+        TrainError: missing or unsuitable records, an incompatible checkpoint, a run folder in the way.
+    """
+    import shutil
+
+    t_start = time.perf_counter()
+    if steps is not None:
+        job = job.model_copy(update={"train": job.train.model_copy(update={"steps": int(steps)})})
+    tc = job.train
+    records, run = Path(records), Path(run)
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    device = _device(tc, local_rank)
+    ddp = world > 1
+    if ddp and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    main = rank == 0
+    say = log if main else (lambda _m: None)
+    try:
+        ckpt_root = run / "checkpoints"
+        has_ckpt = ckpt_root.is_dir() and any(ckpt_root.glob("step_*/state.json"))
+        if resume and not has_ckpt:
+            raise TrainError(f"{run}: --resume, but the run has no checkpoint")
+        if has_ckpt and not resume:
+            if not overwrite:
+                raise TrainError(f"{run}: a run with checkpoints exists: pass --resume to continue it or "
+                                 f"--overwrite to start again")
+            if main:
+                shutil.rmtree(run)
+        if ddp:
+            torch.distributed.barrier()
+        ds = open_records(records)
+        first = _first_sample(ds)
+        missing = [f for f in FIELDS if f not in first]
+        if missing:
+            raise TrainError(f"{records}: samples lack {missing} (records built with input = 'points' needed)")
+        torch.manual_seed(tc.seed)
+        model, lang = build_model(job, ds, device)
+        cfg = model.cfg
+        semantic = cfg.semantic_dim > 0
+        counts = parameter_counts(model)
+        n_enc = sum(counts[k] for k in ("point_encoder", "recon", "pred", "mask_token", "plane_embed"))
+        say(f"model: preset {job.preset}, {counts['total']:,} parameters (encoder {n_enc:,}, render head "
+            f"{counts['render_head']:,}, action decoder {counts['action']:,})")
+        start_step, epoch, batch0 = 0, 0, 0
+        optimizer = _optimizer(model, tc.phase, tc)
+        if resume:
+            ck = find_checkpoint(run)
+            state = read_state(ck)
+            saved = TrainJob.from_dict(state.get("job", {}), source=str(ck / "state.json"))
+            if saved.model_copy(update={"train": saved.train.model_copy(update={"steps": tc.steps})}) != job:
+                raise TrainError(f"{ck / 'state.json'}: the run's config differs from this one (only steps may "
+                                 f"change on --resume)")
+            load_model_weights(ck, model)
+            load_optimizer(ck, model, optimizer, state)
+            start_step = int(state["step"])
+            epoch, batch0 = int(state["data"]["epoch"]), int(state["data"]["batch"])
+            say(f"resumed from {ck} at step {start_step}")
+        elif tc.init_from:
+            ck = find_checkpoint(Path(tc.init_from))
+            src = read_state(ck)
+            _check_init(src, cfg, ck)
+            skip = ("action.",) if tc.phase == "finetune" and src.get("phase") == "pretrain" else ()
+            if cfg.semantic_dim != src.get("model_config", {}).get("semantic_dim", 0):
+                skip = (*skip, "render_head.semantic.")
+            left = load_model_weights(ck, model, skip_prefixes=skip, strict=False)
+            say(f"initialised from {ck} ({len(left)} tensors left at their initial values)")
+        if main:
+            run.mkdir(parents=True, exist_ok=True)
+            job.save(run / TrainJob.FILENAME)
+            (run / "run.json").write_text(json.dumps({
+                "records": str(records.resolve()), "parameters": counts, "model_config": cfg.model_dump(mode="json"),
+                "language_dim": lang.dim, "world_size": world, "holdout_every": tc.holdout_every,
+                "phase": tc.phase}, indent=2) + "\n", encoding="utf-8")
+        metrics = MetricsLog(run, enabled=main)
+        metrics.truncate_after(start_step)
+        train_pos, held_pos = split_positions(ds.total_samples, tc.holdout_every)
+        prep = _prep(job, cfg, semantic)
+        probe = BatchStream(ds, train_pos, prep, batch_size=tc.batch_size, epoch=0, world=world, rank=rank)
+        nb = probe.batches_per_epoch()
+        if nb == 0:
+            raise TrainError(f"{records}: {len(train_pos)} training samples, fewer than one batch of "
+                             f"{tc.batch_size} x {world} process(es): lower train.batch_size")
+        if batch0 >= nb:
+            epoch, batch0 = epoch + 1, 0
+        net: torch.nn.Module = model
+        if tc.compile:
+            net = torch.compile(net)  # type: ignore[assignment]
+        if ddp:
+            net = torch.nn.parallel.DistributedDataParallel(net, device_ids=[local_rank] if device.type == "cuda"
+                                                            else None)
+        amp = tc.amp == "bf16" or (tc.amp == "auto" and device.type == "cuda")
+        eval_positions = held_pos[: tc.eval_samples] if tc.eval_samples else held_pos
+        model.train()
+        step = start_step
+        last: dict[str, float] = {}
+        ckpt_path: Path | None = None
+        t_log, n_log = time.perf_counter(), 0
+        say(f"training: phase {tc.phase}, steps {start_step + 1}..{tc.steps}, batch {tc.batch_size} x {world}, "
+            f"{len(train_pos)} training / {len(held_pos)} held-out samples, device {device}")
+
+        def _eval() -> EvalResult:
+            return evaluate(model, ds, eval_positions, prep, lang, device,
+                            render=tc.phase == "pretrain" or True, actions=tc.phase == "finetune")
+
+        stopping = False
+        while step < tc.steps and not stopping:
+            stream = BatchStream(ds, train_pos, prep, batch_size=tc.batch_size, epoch=epoch, start_batch=batch0,
+                                 world=world, rank=rank)
+            loader = torch.utils.data.DataLoader(stream, batch_size=None, num_workers=tc.num_workers)
+            for _ep, b, batch in loader:
+                step += 1
+                for g in optimizer.param_groups:
+                    g["lr"] = lr_at(step, lr=tc.lr, min_lr=tc.min_lr, warmup=tc.warmup_steps, total=tc.steps)
+                batch = _to(batch, device)
+                batch["lang"], batch["lang_valid"] = lang(batch["instruction"])
+                gen = torch.Generator(device=device)
+                gen.manual_seed((tc.seed * 1_000_003 + step * 7919 + rank) % (2**63))
+                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+                    out = net(batch, mode=tc.phase, generator=gen)
+                loss, terms = compute_losses(model, out, batch, job, tc.phase)
+                if not torch.isfinite(loss):
+                    raise TrainError(f"step {step}: the loss is {float(loss.detach())} (lower train.lr?)")
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                gnorm = torch.nn.utils.clip_grad_norm_(
+                    [p for p in model.parameters() if p.requires_grad],
+                    tc.grad_clip if tc.grad_clip > 0 else float("inf"))
+                optimizer.step()
+                n_log += tc.batch_size * world
+                epoch_next, batch_next = (epoch, b + 1) if b + 1 < nb else (epoch + 1, 0)
+                if step % tc.log_every == 0 or step == tc.steps:
+                    dt = time.perf_counter() - t_log
+                    last = {"loss": float(loss.detach()), "grad_norm": float(gnorm), **terms}
+                    metrics.write({"step": step, "epoch": epoch, "split": "train",
+                                   "lr": optimizer.param_groups[0]["lr"], "samples_per_s": n_log / max(dt, 1e-9),
+                                   **last})
+                    say(f"step {step}/{tc.steps} loss {float(loss.detach()):.4f} " + " ".join(
+                        f"{k} {v:.4g}" for k, v in terms.items() if k in ("psnr_t", "psnr_k", "absrel_k",
+                                                                          "trans_err_m", "rot_acc")))
+                    t_log, n_log = time.perf_counter(), 0
+                if tc.eval_every and step % tc.eval_every == 0 and step != tc.steps and main and len(eval_positions):
+                    metrics.write({"step": step, "split": "eval", **_eval().metrics})
+                stopping = stop_after is not None and step - start_step >= stop_after
+                if step % tc.checkpoint_every == 0 or step == tc.steps or stopping:
+                    if main:
+                        ckpt_path = save_checkpoint(run, step, model, optimizer, {
+                            "phase": tc.phase, "job": job.model_dump(mode="json"),
+                            "model_config": cfg.model_dump(mode="json"), "language_dim": lang.dim,
+                            "data": {"epoch": epoch_next, "batch": batch_next,
+                                     "samples": step * tc.batch_size * world}}, keep=tc.keep_checkpoints)
+                    if ddp:
+                        torch.distributed.barrier()
+                if step >= tc.steps or stopping:
+                    break
+            else:
+                epoch, batch0 = epoch + 1, 0
+                continue
+            break
+        final_eval: dict[str, float] = {}
+        if main and len(eval_positions) and not stopping:
+            final_eval = _eval().metrics
+            metrics.write({"step": step, "split": "eval", **final_eval})
+            say("eval: " + " ".join(f"{k} {v:.4g}" for k, v in final_eval.items()))
+        metrics.close()
+        return TrainReport(run=run, steps=step, seconds=time.perf_counter() - t_start, final=last, eval=final_eval,
+                           parameters=counts, checkpoint=ckpt_path)
+    except DynarendError:
+        raise
+    except (OSError, ValueError) as err:
+        raise TrainError(f"training in {run}: {err}") from err
+    finally:
+        if ddp and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()

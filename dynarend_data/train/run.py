@@ -1,0 +1,168 @@
+"""Whole-run helpers: evaluation, inspection and the demo's short run.
+
+``evaluate_run`` (``dynarend eval``), ``inspect_run`` (``dynarend inspect RUN``) and ``demo_train`` (the demo's
+short tiny-preset run).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dynarend_data.errors import TrainError
+
+__all__ = ["demo_train", "evaluate_run", "inspect_run", "load_run_model"]
+
+
+def load_run_model(run: Path, device: str = "cpu") -> tuple[Any, Any, Any, dict[str, Any], Path]:
+    """``(model, language, job, state, checkpoint)`` of the newest checkpoint of ``run`` (or a checkpoint folder)."""
+    import torch
+
+    from dynarend_data.formats.train import TrainJob
+    from dynarend_data.model.config import ModelConfig
+    from dynarend_data.model.dynarend import DynaRend
+    from dynarend_data.train.checkpoint import find_checkpoint, load_model_weights, read_state
+    from dynarend_data.train.loop import Language
+
+    ck = find_checkpoint(Path(run))
+    state = read_state(ck)
+    try:
+        job = TrainJob.from_dict(state["job"], source=str(ck / "state.json"))
+        cfg = ModelConfig(**state["model_config"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise TrainError(f"{ck / 'state.json'}: field 'job' / 'model_config': not a usable config: {err}") from err
+    dev = torch.device(device)
+    lang = Language(cfg, dev)
+    model = DynaRend(cfg, language_dim=int(state.get("language_dim", lang.dim))).to(dev)
+    load_model_weights(ck, model)
+    model.eval()
+    return model, lang, job, state, ck
+
+
+def _positions(run: Path, records: Path, ds: Any, holdout_every: int, max_samples: int | None) -> np.ndarray:
+    from dynarend_data.train.loop import split_positions
+
+    info = {}
+    run_json = Path(run) / "run.json"
+    if run_json.is_file():
+        info = json.loads(run_json.read_text(encoding="utf-8"))
+    same = info.get("records") == str(Path(records).resolve())
+    pos = split_positions(ds.total_samples, holdout_every)[1] if same and holdout_every else \
+        np.arange(ds.total_samples)
+    return pos[:max_samples] if max_samples else pos
+
+
+def evaluate_run(run: Path, records: Path, *, max_samples: int | None = None, device: str = "cpu",
+                 keep_images: int = 0) -> dict[str, float]:
+    """Rendering and action metrics of ``run``'s newest checkpoint on ``records``.
+
+    Only the held-out samples are used when ``records`` are the run's own training records.
+    """
+    return _evaluate(run, records, max_samples=max_samples, device=device, keep_images=keep_images)[0]
+
+
+def _evaluate(run: Path, records: Path, *, max_samples: int | None, device: str, keep_images: int) -> Any:
+    import torch
+
+    from dynarend_data.train.eval import evaluate
+    from dynarend_data.train.loop import _prep, open_records
+
+    model, lang, job, _state, _ck = load_run_model(run, device)
+    ds = open_records(Path(records))
+    pos = _positions(run, records, ds, job.train.holdout_every, max_samples)
+    if len(pos) == 0:
+        raise TrainError(f"{records}: no samples to evaluate")
+    res = evaluate(model, ds, pos, _prep(job, model.cfg, False), lang, torch.device(device), keep_images=keep_images)
+    return res.metrics, res.images
+
+
+def inspect_run(run_dir: Path, out_dir: Path, *, views: int = 4) -> list[Path]:
+    """Plot a run's curves and render held-out views next to their targets; return the PNGs written.
+
+    ``curves.png``: every logged training term and the evaluation metrics against the step. ``views.png`` (when the
+    run's records are still where they were): per held-out view, target RGB, rendered RGB, target depth, rendered
+    depth, the pixels scored.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dynarend_data.viz import colorize_depth, grid, label, save_png
+
+    run_dir, out_dir = Path(run_dir), Path(out_dir)
+    mfile = run_dir / "metrics.jsonl"
+    if not mfile.is_file():
+        raise TrainError(f"{mfile}: no such file (not a training run folder)")
+    rows = [json.loads(ln) for ln in mfile.read_text(encoding="utf-8").splitlines() if ln.strip()]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    train_rows = [r for r in rows if r.get("split") == "train"]
+    eval_rows = [r for r in rows if r.get("split") == "eval"]
+    keys = sorted({k for r in train_rows for k, v in r.items() if isinstance(v, (int, float))} -
+                  {"step", "epoch", "samples_per_s"})
+    ekeys = sorted({k for r in eval_rows for k, v in r.items() if isinstance(v, (int, float))} - {"step", "samples"})
+    n = len(keys) + len(ekeys)
+    if n:
+        cols = 4
+        nrows = -(-n // cols)
+        fig, axes = plt.subplots(nrows, cols, figsize=(4 * cols, 2.6 * nrows), squeeze=False)
+        for ax, (k, src) in zip(axes.flat, [(k, train_rows) for k in keys] + [(k, eval_rows) for k in ekeys]):
+            pts = [(r["step"], r[k]) for r in src if isinstance(r.get(k), (int, float))]
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o" if src is eval_rows else None, ms=3)
+            ax.set_title(f"{'eval ' if src is eval_rows else ''}{k}", fontsize=9)
+            ax.tick_params(labelsize=7)
+        for ax in list(axes.flat)[n:]:
+            ax.axis("off")
+        fig.tight_layout()
+        p = out_dir / "curves.png"
+        fig.savefig(p, dpi=80)
+        plt.close(fig)
+        written.append(p)
+    info = json.loads((run_dir / "run.json").read_text(encoding="utf-8")) if (run_dir / "run.json").is_file() else {}
+    records = Path(info.get("records", ""))
+    if views and info.get("records") and (records / "index.json").is_file():
+        _, images = _evaluate(run_dir, records, max_samples=max(1, -(-views // 2)), device="cpu", keep_images=views)
+        grid_rows = []
+        for im in images:
+            near, far = float(im.target_depth[im.valid].min()) if im.valid.any() else 0.0, \
+                float(im.target_depth[im.valid].max()) if im.valid.any() else 1.0
+            u8 = [(np.clip(x, 0, 1) * 255).astype(np.uint8) for x in (im.target_rgb, im.rgb)]
+            scale = max(1, 128 // im.rgb.shape[0])
+            cells = [label(u8[0], f"{im.key} {im.which} target"), label(u8[1], "rendered"),
+                     label(colorize_depth(im.target_depth, near, far), "target depth"),
+                     label(colorize_depth(im.depth, near, far), "rendered depth"),
+                     label(np.repeat(im.valid[..., None] * 255, 3, axis=2).astype(np.uint8), "scored")]
+            grid_rows.append([np.kron(c, np.ones((scale, scale, 1), np.uint8)) if c.shape[0] < 128 else c
+                              for c in cells])
+        if grid_rows:
+            p = out_dir / "views.png"
+            save_png(p, grid(grid_rows))
+            written.append(p)
+    return written
+
+
+def demo_train(records: Path, out: Path, *, steps: int = 40, log: Callable[[str], None] = print) -> dict[str, float]:
+    """The demo's short run: ``tiny`` pretraining on ``records`` into ``out``, then the held-out evaluation.
+
+    ``steps`` steps of batch 4 at lr 1e-3 on the CPU; returns the final metrics (``train_*`` and ``eval_*``).
+    """
+    import torch
+
+    from dynarend_data.formats.train import TrainJob
+    from dynarend_data.train.config import TrainConfig
+    from dynarend_data.train.loop import train
+
+    threads = torch.get_num_threads()
+    try:
+        job = TrainJob(preset="tiny", train=TrainConfig(phase="pretrain", steps=steps, batch_size=4, lr=1e-3,
+                                                        warmup_steps=max(1, steps // 10), log_every=max(1, steps // 4),
+                                                        eval_samples=2, checkpoint_every=steps, device="cpu"))
+        report = train(job, records, out, overwrite=True, log=log)
+    finally:
+        torch.set_num_threads(threads)
+    return {**{f"train_{k}": v for k, v in report.final.items()}, **{f"eval_{k}": v for k, v in report.eval.items()}}
