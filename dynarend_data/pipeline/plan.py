@@ -88,6 +88,15 @@ class Plan:
     tasks: list[TaskSpec]
     forced: tuple[str, ...] = ()
     notes: list[str] = field(default_factory=list)
+    hashes: HashCache | None = None
+    signatures: dict[str, str] = field(default_factory=dict)  # recording path -> stat signature at planning
+
+    def remember(self, recording: Path, sha256: str) -> None:
+        """Cache the sha256 ingest found for ``recording`` under its signature at planning time; save the cache."""
+        sig = self.signatures.get(str(recording))
+        if self.hashes is not None and sig is not None:
+            self.hashes.data[str(recording)] = [sig, sha256]
+            self.hashes.dirty = True
 
     @property
     def todo(self) -> list[TaskSpec]:
@@ -128,7 +137,8 @@ class HashCache:
         self.dirty = False
 
     @staticmethod
-    def _signature(p: Path) -> str:
+    def signature(p: Path) -> str:
+        """A digest of the relative names, sizes and mtimes of the recording's files."""
         files = [p] if p.is_file() else sorted(q for q in p.rglob("*") if q.is_file())
         h = hashlib.sha256()
         for f in files:
@@ -140,7 +150,7 @@ class HashCache:
         """The recording's sha256 (as ingest computes it), from the cache when its files did not change."""
         from dynarend_data.ingest.run import sha256_of
 
-        sig = self._signature(p)
+        sig = self.signature(p)
         hit = self.data.get(str(p))
         if hit is not None and hit[0] == sig:
             return hit[1]
@@ -301,6 +311,8 @@ def plan_job(job: Job, *, force: Sequence[str] = (), workers: int = 1, save_hash
     hashes = HashCache(job.output / ".pipeline" / "hashes.json")
     threads = max(1, (os.cpu_count() or 1) // max(1, workers))
     tasks = [_plan_one(s, job, tuple(force), hashes, threads) for s in sorted(sources, key=lambda s: s.id)]
+    signatures = {str(t.recording): HashCache.signature(t.recording) for t in tasks if t.todo and t.todo[0].stage ==
+                  "ingest"}
     if save_hashes:
         hashes.save()
-    return Plan(job=job, tasks=tasks, forced=tuple(force))
+    return Plan(job=job, tasks=tasks, forced=tuple(force), hashes=hashes, signatures=signatures)

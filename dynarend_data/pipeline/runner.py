@@ -122,6 +122,20 @@ def _execute(job: Job, plan: Plan, kind: str, workers: int, options: RunOptions)
         return local.run(todo)
 
 
+def _remember_hashes(job: Job, plan: Plan, runs: list[RecordingRun]) -> None:
+    """Put the recording hashes ingest computed into the hash cache, so the next plan does not reread them."""
+    from dynarend_data.formats.dataset import DatasetManifest
+
+    for r in runs:
+        if any(s.stage == "ingest" and s.status == "ran" for s in r.stages):
+            with contextlib.suppress(DynarendError, IndexError):
+                man = DatasetManifest.load(job.work / r.id / "dataset" / DatasetManifest.FILENAME)
+                plan.remember(Path(r.source), man.episodes[0].source_sha256)
+    if plan.hashes is not None:
+        with contextlib.suppress(OSError):
+            plan.hashes.save()
+
+
 def run_job(job: Job, options: RunOptions | None = None, *, log: Callable[[str], None] | None = None) -> RunResult:
     """Plan ``job``, run the stages still to do, merge the outputs and write ``<output>/report.json``.
 
@@ -156,6 +170,10 @@ def run_job(job: Job, options: RunOptions | None = None, *, log: Callable[[str],
     started = now()
     job.output.mkdir(parents=True, exist_ok=True)
     with _locked(job.output):
+        for folder in (job.output, job.output / ".pipeline"):  # temporaries of a killed run's report and cache
+            for p in folder.glob(".*.tmp"):
+                with contextlib.suppress(OSError):
+                    p.unlink()
         written = write_synthetic(job)
         if written is not None:
             say(f"synthetic: wrote {len(syn.formats) if syn else 0} recording(s) into {written}")
@@ -166,6 +184,7 @@ def run_job(job: Job, options: RunOptions | None = None, *, log: Callable[[str],
             raise PipelineError(f"the executor returned no result for {missing[0]}")
         runs = [ran[t.id] if t.todo else _up_to_date(t) for t in plan.tasks]
         ok = [r.id for r in runs if r.status == "done"]
+        _remember_hashes(job, plan, runs)
         errors: list[str] = []
         dataset = records = None
         episodes = samples = shards = 0

@@ -24,25 +24,38 @@ from dynarend_data.formats.pipeline import RecordingRun, StageRun
 from dynarend_data.io import atomic_write_text
 from dynarend_data.pipeline.plan import AUGMENT_MARKER, Step, TaskSpec
 
-__all__ = ["Event", "failed_run", "run_task"]
+__all__ = ["Event", "clean_partials", "failed_run", "run_task"]
 
 #: ``(kind, recording id, stage, status)``: kind is ``start`` or ``end``; status is the StageRun status at ``end``.
 Event = tuple[str, str, str, str]
 
 
-def _clean_partials(folder: Path) -> None:
-    """Remove what an interrupted (killed) atomic write left in ``folder``: ``.<name>.*.partial`` folders."""
-    if folder.is_dir():
-        for p in folder.iterdir():
-            if p.name.startswith(".") and p.name.endswith(".partial"):
-                shutil.rmtree(p, ignore_errors=True)
+def clean_partials(folder: Path) -> list[Path]:
+    """Remove what killed atomic writes left under ``folder`` (``.<name>.*.partial`` folders, ``.<name>*.tmp`` files).
+
+    Only safe while nothing else writes there: the runner holds the output folder's lock.
+    """
+    removed: list[Path] = []
+    if not folder.is_dir():
+        return removed
+    for root, dirs, files in os.walk(folder):
+        for d in list(dirs):
+            if d.startswith(".") and d.endswith(".partial"):
+                shutil.rmtree(Path(root) / d, ignore_errors=True)
+                dirs.remove(d)
+                removed.append(Path(root) / d)
+        for f in files:
+            if f.startswith(".") and f.endswith(".tmp"):
+                with contextlib.suppress(FileNotFoundError):
+                    (Path(root) / f).unlink()
+                removed.append(Path(root) / f)
+    return removed
 
 
 def _ingest(spec: TaskSpec, step: Step, warnings: list[str]) -> None:
     from dynarend_data.ingest.run import run_ingest
 
     spec.work.mkdir(parents=True, exist_ok=True)
-    _clean_partials(spec.work)
     report = run_ingest(spec.configs.ingest, [spec.recording], spec.dataset, episode_id=spec.id)
     warnings += report.warnings
 
@@ -103,6 +116,7 @@ def run_task(spec: TaskSpec, events: Any = None) -> RecordingRun:
         The recording's run: status ``done`` or ``failed`` (with the first error) and one entry per stage.
     """
     os.environ.setdefault("DYNAREND_NO_PROGRESS", "1")  # one bar, the driver's
+    clean_partials(spec.work)  # a killed earlier run's temporaries (the stages resume from their complete parts)
     stages: list[StageRun] = []
     warnings: list[str] = []
     error: str | None = None
