@@ -28,6 +28,7 @@ def all_manifests() -> dict[str, type[Manifest]]:
         "pipeline_report": PipelineReport,
         "topic_map": TopicMap,
         "synthetic_ground_truth": GroundTruth,
+        "train": __import__("dynarend_data.formats.train", fromlist=["TrainJob"]).TrainJob,
     }
 
 
