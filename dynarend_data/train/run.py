@@ -146,7 +146,7 @@ def inspect_run(run_dir: Path, out_dir: Path, *, views: int = 4) -> list[Path]:
     return written
 
 
-def demo_train(records: Path, out: Path, *, steps: int = 40, log: Callable[[str], None] = print) -> dict[str, float]:
+def demo_train(records: Path, out: Path, *, steps: int = 20, log: Callable[[str], None] = print) -> dict[str, float]:
     """The demo's short run: ``tiny`` pretraining on ``records`` into ``out``, then the held-out evaluation.
 
     ``steps`` steps of batch 4 at lr 1e-3 on the CPU; returns the final metrics (``train_*`` and ``eval_*``).
@@ -161,7 +161,7 @@ def demo_train(records: Path, out: Path, *, steps: int = 40, log: Callable[[str]
     try:
         job = TrainJob(preset="tiny", train=TrainConfig(phase="pretrain", steps=steps, batch_size=4, lr=1e-3,
                                                         warmup_steps=max(1, steps // 10), log_every=max(1, steps // 4),
-                                                        eval_samples=2, checkpoint_every=steps, device="cpu"))
+                                                        eval_samples=1, checkpoint_every=steps, device="cpu"))
         report = train(job, records, out, overwrite=True, log=log)
     finally:
         torch.set_num_threads(threads)
