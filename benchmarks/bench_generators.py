@@ -109,6 +109,30 @@ def run_depth(name: str, args: dict[str, Any], views: list[dict[str, Any]],
     return [as_estimate(o, v["warped"].depth.shape, name).depth for o, v in zip(outs, views)], dt
 
 
+def tiny_models(root: Path) -> dict[str, str]:
+    """Tiny randomly initialised checkpoints of the learned built-ins (their plumbing's speed, not the models')."""
+    import sys
+
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "plugins"))
+    import conftest as tiny  # the test suite's tiny models
+
+    torch.manual_seed(0)
+    out = {}
+    for name, fixture in (("diffusers-inpaint", tiny.tiny_sd_inpaint_dir), ("depth-anything-v2",
+                          tiny.tiny_depth_anything_dir), ("dinov2", tiny.tiny_dinov2_dir)):
+        factory = root / name
+
+        class _F:
+            def mktemp(self, _: str, f: Path = factory) -> Path:
+                f.mkdir(parents=True)
+                return f
+
+        out[name] = str(fixture.__wrapped__(_F()))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--trajectories", type=int, default=2)
@@ -116,6 +140,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None, help="torch / OpenCV threads")
     ap.add_argument("--model-dirs", nargs="*", default=[], metavar="PLUGIN=DIR",
                     help="real weights: diffusers-inpaint=DIR, depth-anything-v2=DIR")
+    ap.add_argument("--tiny", action="store_true",
+                    help="also time the learned built-ins with tiny random models (their wrappers' overhead)")
     args = ap.parse_args()
     if args.threads:
         import cv2
@@ -158,8 +184,8 @@ def main() -> None:
                   f"{n_views / dt:8.1f}")
         deps: list[tuple[str, str, dict[str, Any], str]] = [
             ("warped depth (holes 0)", "", {}, "none"),
-            ("rendered background", "rendered", {}, "none"),
-            ("rendered nearest", "rendered", {"fill": "nearest"}, "none"),
+            ("rendered nearest (default)", "rendered", {}, "none"),
+            ("rendered background", "rendered", {"fill": "background"}, "none"),
         ]
         if "depth-anything-v2" in models:
             deps.append(("depth-anything-v2", "depth-anything-v2", {"model": models["depth-anything-v2"]},
@@ -179,6 +205,25 @@ def main() -> None:
             d = np.concatenate(outs)
             print(f"{label:34s} {absrel(d, gt_d, np.ones_like(h)):10.4f} {absrel(d, gt_d, h):8.4f} "
                   f"{absrel(d, gt_d, hw):11.4f} {rate}")
+        if args.tiny:
+            from dynarend_data.plugins import get_feature_teacher
+
+            tiny = tiny_models(root / "tiny")
+            print("tiny random models (hidden 32; the plugin code path and its overhead, not a real model's speed):")
+            few = views[: max(1, len(views) // 4)]
+            n_few = sum(v["warped"].frames for v in few)
+            # the tiny VAE downsamples only 2x (attention over 128x128 latents at 256 px): run it at 64 px
+            _, dt = run_generator("diffusers-inpaint", {"model": tiny["diffusers-inpaint"], "steps": 2,
+                                                        "batch_size": 5, "size": 64}, few)
+            print(f"  diffusers-inpaint (2 steps, size 64)  {n_few / dt:8.1f} views/s")
+            _, dt = run_depth("depth-anything-v2", {"model": tiny["depth-anything-v2"]}, few,
+                              [v["warped"].rgb for v in few])
+            print(f"  depth-anything-v2 (+ alignment)      {n_few / dt:8.1f} views/s")
+            teacher = get_feature_teacher("dinov2", model=tiny["dinov2"], resolution=224)
+            imgs = np.concatenate([v["warped"].rgb for v in few])
+            t0 = time.perf_counter()
+            teacher.features(imgs)
+            print(f"  dinov2 (224 px)                      {len(imgs) / (time.perf_counter() - t0):8.1f} views/s")
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
