@@ -64,11 +64,13 @@ def run_demo(out: Path, *, overwrite: bool = False, log: Callable[[str], None] =
     report.outputs.append(("keyframe timelines (PNG)", out / "timelines"))
 
     log(f"[4/{steps}] augment: fused cloud per keyframe, perturbed-pose trajectories (<= 30 deg), warped views "
-        f"+ masks at 256x256")
+        f"+ masks at 256x256, holes filled by opencv-inpaint, depth completed by 'rendered'")
     from dynarend_data.augment.stage import AugmentConfig, run_augment
-    aug = run_augment(AugmentConfig(trajectories=1, frames=6), out / "dataset")
+
+    aug = run_augment(AugmentConfig(trajectories=1, frames=6, generator="opencv-inpaint", depth="rendered"),
+                      out / "dataset")
     log(f"      {aug.summary()}")
-    report.outputs.append(("augment (clouds, warps, masks)", out / "dataset" / "augment"))
+    report.outputs.append(("augment (clouds, warps, masks, generated views, depth)", out / "dataset" / "augment"))
 
     log(f"[5/{steps}] records: WebDataset shards, one sample per 5th frame (points, target views at t and at the "
         f"next keyframe incl. 2 warped views, action)")
