@@ -30,14 +30,10 @@ def run_inspect(args: argparse.Namespace) -> int:
         report = inspect_dataset(path, args.out, episode=args.episode, overwrite=args.overwrite, log=print)
         print(f"open {report.index_html}")
         return 0
-    import importlib
+    if (path / "run.json").is_file() or (path / "metrics.jsonl").is_file():
+        from dynarend_data.train.run import inspect_run
 
-    try:
-        train_inspect = importlib.import_module("dynarend_data.train.inspect")
-    except ImportError:  # pragma: no cover - the trainer is part of the package
-        train_inspect = None
-    if train_inspect is not None and train_inspect.is_run_dir(path):
-        for png in train_inspect.inspect_run(path, args.out):
+        for png in inspect_run(path, args.out):
             print(png)
         return 0
     raise DynarendError(f"{path}: expected a dataset folder (with {DatasetManifest.FILENAME}) or a training run "

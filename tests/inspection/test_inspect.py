@@ -141,3 +141,22 @@ def test_inspect_cli_and_bad_input(augmented_dataset: Path, tmp_path: Path, caps
     assert "expected a dataset folder" in capsys.readouterr().err
     assert not (tmp_path / "y").exists()
     assert not list(tmp_path.glob(".*.partial"))
+
+
+def test_inspect_a_training_run(augmented_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from dynarend_data.formats.train import TrainJob
+    from dynarend_data.records.config import RecordsConfig
+    from dynarend_data.records.writer import build_records
+    from dynarend_data.train.config import TrainConfig
+    from dynarend_data.train.loop import train
+
+    build_records(RecordsConfig(resolution=32, max_points=1000, generated_views=1), augmented_dataset,
+                  tmp_path / "rec")
+    job = TrainJob(preset="tiny", model=dict(coarse_samples=8, fine_depth_samples=4, fine_uniform_samples=4),
+                   train=TrainConfig(steps=2, batch_size=2, warmup_steps=1, log_every=1, eval_samples=1,
+                                     checkpoint_every=2, rays_per_view=16, device="cpu"))
+    train(job, tmp_path / "rec", tmp_path / "run", log=lambda _m: None)
+    assert main(["inspect", str(tmp_path / "run"), "--out", str(tmp_path / "page")]) == 0
+    printed = capsys.readouterr().out.split()
+    assert {Path(p).name for p in printed} == {"curves.png", "views.png"}
+    assert all(cv2.imread(p) is not None for p in printed)
