@@ -220,9 +220,12 @@ def add_augment(p: argparse.ArgumentParser) -> None:
 
 def run_augment(args: argparse.Namespace) -> int:
     """``dynarend augment``: fused clouds and warped perturbed-pose views per keyframe."""
+    from pydantic import ValidationError as PydanticValidationError
+
     from dynarend_data.augment.stage import AugmentConfig
     from dynarend_data.augment.stage import run_augment as augment
     from dynarend_data.errors import ConfigError
+    from dynarend_data.formats.base import describe_validation_error
     from dynarend_data.plugins import parse_plugin_args
 
     try:
@@ -235,6 +238,8 @@ def run_augment(args: argparse.Namespace) -> int:
             depth=args.depth, depth_args=parse_plugin_args(args.depth_arg, "--depth-arg"),
             teacher=args.teacher, teacher_args=parse_plugin_args(args.teacher_arg, "--teacher-arg"),
         )
+    except PydanticValidationError as err:
+        raise ConfigError(f"augment options: {describe_validation_error(err)}") from err
     except ValueError as err:
         raise ConfigError(f"augment options: {err}") from err
     report = augment(cfg, args.dataset, overwrite=args.overwrite, log=lambda m: print(m, file=sys.stderr))
