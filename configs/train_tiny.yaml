@@ -3,7 +3,7 @@
 format: dynarend.train
 format_version: 1
 preset: tiny
-model: {}                      # ModelConfig fields over the preset (docs/trainer.md)
+model: {}                      # ModelConfig fields over the preset (docs/trainer.md); tiny masks 0.25
 train:
   phase: pretrain              # then: --phase finetune --init runs/tiny
   steps: 300

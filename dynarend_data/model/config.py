@@ -126,7 +126,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(
         width=48, heads=4, recon_layers=2, pred_layers=2, mlp_ratio=4.0, point_hidden=(32, 48), language_dim=32,
         language_max_tokens=8, render_width=48, render_layers=2, coarse_samples=32, fine_depth_samples=16,
-        fine_uniform_samples=16, heatmap_res=64, action_hidden=48, mask_ratio=0.5,
+        fine_uniform_samples=16, heatmap_res=64, action_hidden=48, mask_ratio=0.25,
     ),
 }
 

@@ -43,7 +43,7 @@ def test_gradient_reaches_every_parameter_in_both_phases():
     model = DynaRend(cfg)
     b = _batch(cfg)
     out = model(b, mode="pretrain", generator=torch.Generator().manual_seed(1))
-    assert out["mask"].sum(dim=1).tolist() == [round(0.5 * cfg.tokens)] * 2
+    assert out["mask"].sum(dim=1).tolist() == [round(cfg.mask_ratio * cfg.tokens)] * 2
     loss = sum(o.rgb.sum() + o.depth.sum() + o.semantic.sum() for br in ("t", "k") for o in out[br])
     loss.backward()
     for n, p in model.phase_parameters("pretrain").items():

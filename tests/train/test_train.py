@@ -81,11 +81,15 @@ def test_pretrain_then_finetune_improve_held_out_metrics(train_records, tiny_job
     rep = train(pre, train_records, tmp_path / "pre", log=lambda _m: None)
     ev = rep.eval
     assert ev["depth_absrel"] < 0.15, ev
-    assert ev["psnr"] > 18.0, ev  # an untrained model renders ~10-12 dB here
+    # An untrained model renders ~10-12 dB here; psnr_constant is each view's own mean colour (an oracle constant,
+    # 22.9 dB on these records), which 40 steps do not reach (300 steps just pass it: BENCHMARKS.md).
+    assert ev["psnr"] > ev["psnr_constant"] - 3.0, ev
     ft = tiny_job(phase="finetune", init_from=str(tmp_path / "pre"), steps=40, batch_size=4, lr=2e-3,
                   warmup_steps=5, log_every=10, checkpoint_every=40, eval_samples=3)
     rep2 = train(ft, train_records, tmp_path / "ft", log=lambda _m: None)
-    assert rep2.eval["trans_err_m"] < 0.2, rep2.eval  # chance (a random cell of the workspace): ~0.4 m
+    # chance (a random cell of the workspace): ~0.4 m; predicting the training targets' mean: ~0.10 m (300 steps
+    # reach ~0.08 m: BENCHMARKS.md)
+    assert rep2.eval["trans_err_m"] < 0.2, rep2.eval
     pngs = inspect_run(tmp_path / "pre", tmp_path / "inspect", views=2)
     assert {p.name for p in pngs} == {"curves.png", "views.png"} and all(p.stat().st_size > 1000 for p in pngs)
     m = evaluate_run(tmp_path / "ft", train_records, max_samples=2)
