@@ -59,7 +59,9 @@ def run_run(args: argparse.Namespace) -> int:
     print(report.to_json() if args.json else report_text(report), end="" if args.json else "\n")
     failed = [r for r in report.recordings if r.status == "failed"]
     for r in failed:
-        print(f"error: {r.id} ({r.source}): {(r.error or '').splitlines()[0]}", file=sys.stderr)
+        msg = (r.error or "").splitlines()[0]
+        where = r.id if r.source in msg else f"{r.id} ({r.source})"  # stage errors name the file already
+        print(f"error: {where}: {msg}", file=sys.stderr)
     for e in report.errors:
         print(f"error: {e}", file=sys.stderr)
     if failed:

@@ -6,7 +6,8 @@
 * Each recording is one Ray task (``num_cpus=1``) running its stages, as locally. When augment runs a generator
   other than ``none`` and ``executor.num_gpus_per_generator`` > 0, a recording becomes three chained calls:
   ingest + keyframe as a task, augment on one of ``executor.generator_actors`` actors holding that many GPUs each
-  (the generator's weights load once per actor, not once per recording), records as a task.
+  (the pool bounds how many recordings hold a GPU at once; actors reserve no CPU, so they never starve the CPU
+  tasks they wait for; run_augment builds its plugins per call), records as a task.
 * Retries: a task whose worker process dies is rerun by Ray up to ``max_retries`` times (``max_retries``; actors
   ``max_restarts`` / ``max_task_retries``); a stage that raises is not retried: the task records the error and
   returns, as locally. Stages write atomically and resume, so a rerun continues where the dead one stopped.
@@ -52,7 +53,7 @@ def _ray_task(spec: TaskSpec, previous: RecordingRun | None = None) -> Recording
 
 
 class _AugmentActor:
-    """Holds a GPU (and, through the plugin registry's caches, a generator's weights) across recordings."""
+    """Holds ``num_gpus`` GPUs and runs the augment step of one recording after another."""
 
     def run(self, spec: TaskSpec, previous: RecordingRun | None) -> RecordingRun:
         """Run the augment step of ``spec`` after ``previous``."""
@@ -109,7 +110,7 @@ class RayExecutor:
         cfg = tasks[0].configs.augment
         pool: list[Any] = []
         if cfg is not None and getattr(cfg, "generator", "none") != "none" and self.num_gpus > 0:
-            actor_cls = ray.remote(_AugmentActor).options(num_cpus=1, num_gpus=self.num_gpus,
+            actor_cls = ray.remote(_AugmentActor).options(num_cpus=0, num_gpus=self.num_gpus,
                                                           max_restarts=self.max_retries,
                                                           max_task_retries=self.max_retries)
             pool = [actor_cls.remote() for _ in range(self.actors)]
@@ -124,6 +125,14 @@ class RayExecutor:
             refs[ref] = t
         results: list[RecordingRun] = []
         pending = list(refs)
+        try:
+            self._collect(ray, refs, pending, results)
+        finally:
+            for actor in pool:
+                ray.kill(actor)
+        return results
+
+    def _collect(self, ray: Any, refs: dict[Any, TaskSpec], pending: list[Any], results: list[RecordingRun]) -> None:
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
@@ -137,4 +146,3 @@ class RayExecutor:
                 results.append(run)
                 if self.on_done is not None:
                     self.on_done(run)
-        return results
