@@ -21,6 +21,7 @@ class DemoReport:
     out: Path
     seconds: float = 0.0
     outputs: list[tuple[str, Path]] = field(default_factory=list)
+    metrics: dict[str, float] = field(default_factory=dict)  # the training run's held-out metrics
 
 
 def run_demo(out: Path, *, overwrite: bool = False, log: Callable[[str], None] = print) -> DemoReport:
@@ -39,7 +40,7 @@ def run_demo(out: Path, *, overwrite: bool = False, log: Callable[[str], None] =
     report = DemoReport(out=out)
     cfg = SynthConfig(seed=0, duration_s=10.0, width=320, height=240, num_cameras=2, wrist_camera=True)
 
-    steps = 8
+    steps = 9
     log(f"[1/{steps}] synth: a 10 s pick-and-place, 2 fixed cameras + 1 wrist camera, 320x240 @ 30 Hz, "
         f"as a ROS2 mcap bag")
     synth = synthesize([cfg], out / "recordings", "ros2-mcap")
@@ -107,7 +108,15 @@ def run_demo(out: Path, *, overwrite: bool = False, log: Callable[[str], None] =
     save_png(png, grid(rows))
     report.outputs.append(("keyframe preview (PNG)", png))
 
-    log(f"[8/{steps}] inspect: summaries, frame grids, timelines and contact sheets on one static page")
+    log(f"[8/{steps}] train: a short run of the tiny DynaRend preset (masked triplane reconstruction + future "
+        f"prediction) on the records, then held-out rendering metrics")
+    from dynarend_data.train.run import demo_train
+
+    metrics = demo_train(out / "records", out / "train", log=lambda m: log(f"      {m}"))
+    report.metrics = {k: float(v) for k, v in metrics.items() if k.startswith("eval_")}
+    report.outputs.append(("training run (checkpoints, metrics.jsonl)", out / "train"))
+
+    log(f"[9/{steps}] inspect: summaries, frame grids, timelines and contact sheets on one static page")
     from dynarend_data.inspection.dataset import inspect_dataset
 
     page = inspect_dataset(out / "dataset", out / "inspect")

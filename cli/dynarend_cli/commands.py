@@ -105,6 +105,11 @@ def run_demo(args: argparse.Namespace) -> int:
     print(f"demo finished in {report.seconds:.1f} s; outputs in {report.out}:")
     for what, path in report.outputs:
         print(f"  {what:<28} {path}")
+    if report.metrics:
+        m = report.metrics
+        print(f"final held-out metrics of the short training run: PSNR {m.get('eval_psnr', float('nan')):.2f} dB "
+              f"(constant-colour baseline {m.get('eval_psnr_constant', float('nan')):.2f} dB), depth AbsRel "
+              f"{m.get('eval_depth_absrel', float('nan')):.3f}")
     return 0
 
 

@@ -102,5 +102,9 @@ def test_demo_runs_and_reports(tmp_path):
     refs = re.findall(r'<img src="([^"]+)"', page.read_text())
     assert len(refs) >= 3 and all((page.parent / ref).is_file() for ref in refs)
     assert any("/augment/" in ref for ref in refs)
+    assert (out / "train" / "metrics.jsonl").is_file()
+    m = re.search(r"final held-out metrics .*: PSNR ([0-9.]+) dB .* depth AbsRel ([0-9.]+)", r.stdout)
+    assert m, r.stdout[-2000:]
+    assert float(m.group(1)) > 12.0 and float(m.group(2)) < 0.5  # 20 steps: far from converged, but learning
     r = run("demo", "--out", str(out))
     assert r.returncode == 1 and "--overwrite" in r.stderr
