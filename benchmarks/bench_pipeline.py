@@ -6,7 +6,8 @@ cameras at 10 Hz (`--width` x `--height`) and robot state at 100 Hz. Stages: ing
 (every frame, `--resolution`, up to 4 generated views per sample).
 
 - peer: the four stage functions called one after the other on one dataset holding all 4 recordings (what a user
-  would script without `dynarend run`): `run_ingest`, `run_keyframes`, `run_augment`, `build_records(workers=2)`.
+  would script without `dynarend run`): `run_ingest`, `run_keyframes`, `run_augment`, `build_records(workers=2)`,
+  in this process with `OMP_NUM_THREADS=1` (unless set), the math-library threading of the pipeline's workers.
 - ours: `dynarend run` (local executor) with `--workers 1` and `--workers 2`, each into a fresh output folder; the
   speed-up is the 1-worker wall time over the 2-worker one. The two runs' records are checked to be byte-identical.
 - ratio: processing time over recording time, (a) of one recording alone (one task: its stages run one after the
@@ -102,6 +103,7 @@ def main() -> None:
     ap.add_argument("--keep", type=Path, default=None, help="work in this folder and keep it")
     args = ap.parse_args()
     os.environ.setdefault("DYNAREND_NO_PROGRESS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # the peer gets the threading the pipeline's workers use
     root = args.keep or Path(tempfile.mkdtemp(prefix="bench_pipeline_"))
     root.mkdir(parents=True, exist_ok=True)
     print(f"machine: {platform.platform()}, {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "

@@ -2,7 +2,8 @@
 
 * Processes are started with ``spawn`` (no fork of a driver that holds threads and open files) and die with the
   driver (Linux ``PR_SET_PDEATHSIG``): a killed run leaves no worker writing into the output behind it.
-* Each worker limits its math libraries to ``cores / workers`` threads, so N workers do not oversubscribe.
+* Each worker runs its math libraries (OpenMP, MKL, OpenBLAS: torch, numpy) on one thread, as Ray does, and the
+  records stage's sample threads on ``cores / workers``, so N workers do not oversubscribe the cores.
 * A stage that raises is recorded by the task itself (:func:`~dynarend_data.pipeline.task.run_task`). A worker
   that *dies* (a signal, out of memory, a segfault in a decoder) breaks the pool: the tasks that were running are
   charged one attempt and rerun alone, each in a fresh one-process pool, up to ``max_retries`` more times (as Ray
@@ -45,8 +46,11 @@ def die_with_parent(parent: int) -> None:
 
 def _init_worker(parent: int, threads: int) -> None:
     die_with_parent(parent)
+    # One math-library thread per worker process, as Ray sets for its workers: parallelism comes from the pool.
+    # (On the shared 2-core box torch's splatting took 23.5 s with 2 OpenMP threads and 3.4 s with 1.) The
+    # records stage's sample threads (``threads``) release the GIL and are set per task.
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
-        os.environ.setdefault(var, str(threads))
+        os.environ.setdefault(var, "1")
     os.environ["DYNAREND_NO_PROGRESS"] = "1"
 
 

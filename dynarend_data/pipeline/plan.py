@@ -228,7 +228,11 @@ def _plan_one(src: Source, job: Job, force: Sequence[str], hashes: HashCache, th
     if man is None:
         add("ingest", "forced" if "ingest" in force else "no output")
     else:
-        why = recorded("ingest", cfgs.hash("ingest"), hashlib.sha256(hashes.sha256(src.path).encode()).hexdigest())
+        try:
+            source = hashlib.sha256(hashes.sha256(src.path).encode()).hexdigest()
+        except OSError:  # unreadable now: ingest runs and reports it, naming the file
+            source = ""
+        why = recorded("ingest", cfgs.hash("ingest"), source)
         if why is None and ([e.id for e in man.episodes] != [src.id] or not (ep / "episode.json").is_file()):
             why = "output incomplete"
         add("ingest", why)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -198,6 +199,10 @@ def run_job(job: Job, options: RunOptions | None = None, *, log: Callable[[str],
                     records, samples, shards = str(rep.out), rep.samples, rep.shards
             except DynarendError as err:
                 errors.append(str(err))
+        else:  # the merged outputs hold exactly the recordings that are done: none
+            for folder in (job.dataset, job.records):
+                if folder.exists():
+                    shutil.rmtree(folder)
         failed = sum(r.status == "failed" for r in runs)
         report = PipelineReport(
             job=job.spec.name, job_file=str(job.path), executor=kind, workers=workers, started_at=started,

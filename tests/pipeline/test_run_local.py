@@ -115,3 +115,13 @@ def test_progress_is_quiet_without_a_terminal_and_drawn_on_one(reference, capsys
         bar.event(("end", "a", "ingest", "ran"))
         bar.done(reference.report.recordings[0], stages_from_events=True)
     assert "recordings" in buf.getvalue() and "stages" in buf.getvalue()
+
+
+def test_a_second_run_on_the_same_output_is_refused(job_dir, reference, capsys):
+    import fcntl
+
+    with open(job_dir / "out" / ".pipeline" / "lock", "a+") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        code = main(["run", str(job_dir / "job.yaml")])
+    err = capsys.readouterr().err
+    assert code == 1 and "another `dynarend run` is writing here" in err
