@@ -1,8 +1,9 @@
 """Training throughput per preset: forward + backward + AdamW step time of the DynaRend model.
 
 No peer exists for this model; the figure is our own step time (CPU here, the GPU when there is one), on random
-inputs of the records' shapes: ``--batch`` samples of 2000 points, two target views x ``--rays`` rays.
-Usage: ``python benchmarks/bench_train.py [--preset tiny|paper] [--batch B] [--rays R] [--steps N]``.
+inputs of the records' shapes: ``--batch`` samples of ``--points`` points (8192: the tests' records), two
+target views x ``--rays`` rays.
+Usage: ``python benchmarks/bench_train.py [--preset tiny|paper] [--batch B] [--rays R] [--steps N] [--points N]``.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ def main() -> None:
     ap.add_argument("--rays", type=int, default=32)
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--points", type=int, default=8192)
     a = ap.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -30,7 +32,7 @@ def main() -> None:
     cfg = model_config(a.preset)
     model = DynaRend(cfg).to(dev)
     opt = torch.optim.AdamW(model.phase_parameters("pretrain").values(), lr=1e-4)
-    B, N, R = a.batch, 2000, a.rays
+    B, N, R = a.batch, a.points, a.rays
     lo, hi = model.lo, model.hi
     g = torch.Generator(device=dev).manual_seed(0)
     pts = lo + torch.rand(B, N, 3, device=dev, generator=g) * (hi - lo) * torch.tensor([1, 1, 0.4], device=dev)

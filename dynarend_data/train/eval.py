@@ -4,8 +4,9 @@ Rendering: for each sample, target view 0 at t is rendered from ``V_now`` and vi
 ``V_future`` (deterministic samples, no masking, no augmentation), at the records' resolution. Metrics are pooled
 over the pixels with valid depth whose point lies inside the workspace (the pixels the model is trained on): PSNR,
 the PSNR of the best constant colour (each view's mean target colour: the constant-colour baseline) and depth
-AbsRel. Actions: translation error (argmax of the summed 3D heatmap), rotation (all three Euler bins right, and the
-geodesic error of the decoded bins) and gripper accuracy, with rotation and gripper decoded at the predicted position.
+AbsRel. Actions: translation error (argmax of the summed 3D heatmap; mean and median over the samples), rotation
+(all three Euler bins right, and the geodesic error of the decoded bins) and gripper accuracy, with rotation and
+gripper decoded at the predicted position.
 """
 
 from __future__ import annotations
@@ -130,6 +131,7 @@ def evaluate(model: DynaRend, records: RecordsDataset, positions: Sequence[int] 
               "psnr_k": _psnr(se["k"], npx["k"]), "psnr_constant": _psnr(se_base["t"] + se_base["k"], n_all),
               "depth_absrel": rel_sum / rel_n if rel_n else float("nan")}
     if actions and trans:
-        m |= {"trans_err_m": float(np.mean(trans)), "rot_acc": float(np.mean(rot_ok)),
+        m |= {"trans_err_m": float(np.mean(trans)), "trans_err_median_m": float(np.median(trans)),
+              "rot_acc": float(np.mean(rot_ok)),
               "rot_err_deg": float(np.mean(rot_err)), "gripper_acc": float(np.mean(grip_ok))}
     return EvalResult(m, images)

@@ -13,8 +13,9 @@ torch.set_num_threads(1)
 
 @pytest.fixture(scope="session")
 def train_records(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """~49 samples of a 6 s, 2 fixed + wrist camera episode at 64x48 (8 Hz), 32x32 target views, 2 warped views
-    of each next keyframe, 2000 points per sample. Read-only."""
+    """~49 samples of a 6 s, 2 fixed + wrist camera episode at 128x96 (8 Hz), 32x32 target views, 2 warped views
+    of each next keyframe, 8192 points per sample (64x48 cameras give only ~4100 points in the workspace; 2000
+    points capped the per-voxel colour oracle at 25 dB, 8192 at 128x96 give 26.8 dB: docs/trainer.md). Read-only."""
     from dynarend_data.augment.stage import AugmentConfig, run_augment
     from dynarend_data.ingest.run import IngestConfig, run_ingest
     from dynarend_data.keyframes.heuristics import KeyframeConfig
@@ -25,13 +26,13 @@ def train_records(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from dynarend_data.synthetic.run import synthesize
 
     tmp = tmp_path_factory.mktemp("train_records")
-    cfg = SynthConfig(seed=3, duration_s=6.0, width=64, height=48, camera_rate_hz=8.0, robot_rate_hz=40.0,
+    cfg = SynthConfig(seed=3, duration_s=6.0, width=128, height=96, camera_rate_hz=8.0, robot_rate_hz=40.0,
                       num_cameras=2, wrist_camera=True)
     rec = synthesize([cfg], tmp / "rec", "mcap").episodes[0]
     run_ingest(IngestConfig(), [rec.recording], tmp / "ds")
     run_keyframes(KeyframeConfig(), tmp / "ds")
     run_augment(AugmentConfig(trajectories=1, frames=3, resolution=32), tmp / "ds")
-    build_records(RecordsConfig(resolution=32, max_points=2000, generated_views=2), tmp / "ds", tmp / "records")
+    build_records(RecordsConfig(resolution=32, max_points=8192, generated_views=2), tmp / "ds", tmp / "records")
     shutil.rmtree(tmp / "rec")
     return tmp / "records"
 

@@ -82,18 +82,19 @@ def test_pretrain_then_finetune_improve_held_out_metrics(train_records, tiny_job
     ev = rep.eval
     assert ev["depth_absrel"] < 0.15, ev
     # An untrained model renders ~10-12 dB here; psnr_constant is each view's own mean colour (an oracle constant,
-    # 22.9 dB on these records), which 40 steps do not reach (300 steps just pass it: BENCHMARKS.md).
+    # 23.0 dB on these records), which 40 steps do not reach (~21.4 dB; 300 steps give +0.3 dB, 600 +0.8 dB:
+    # BENCHMARKS.md).
     assert ev["psnr"] > ev["psnr_constant"] - 3.0, ev
     ft = tiny_job(phase="finetune", init_from=str(tmp_path / "pre"), steps=40, batch_size=4, lr=2e-3,
                   warmup_steps=5, log_every=10, checkpoint_every=40, eval_samples=3)
     rep2 = train(ft, train_records, tmp_path / "ft", log=lambda _m: None)
-    # chance (a random cell of the workspace): ~0.4 m; predicting the training targets' mean: ~0.10 m (300 steps
-    # reach ~0.08 m: BENCHMARKS.md)
+    # chance (a random cell of the workspace): ~0.4 m; predicting the training targets' mean: ~0.10 m; 40 steps
+    # give ~0.16 m (300 steps: 0.068 m mean, 0.019 m median; one held-out sample is ambiguous: docs/trainer.md)
     assert rep2.eval["trans_err_m"] < 0.2, rep2.eval
     pngs = inspect_run(tmp_path / "pre", tmp_path / "inspect", views=2)
     assert {p.name for p in pngs} == {"curves.png", "views.png"} and all(p.stat().st_size > 1000 for p in pngs)
     m = evaluate_run(tmp_path / "ft", train_records, max_samples=2)
-    assert set(m) >= {"psnr", "depth_absrel", "trans_err_m", "rot_acc", "gripper_acc"}
+    assert set(m) >= {"psnr", "depth_absrel", "trans_err_m", "trans_err_median_m", "rot_acc", "gripper_acc"}
 
 
 def test_bad_inputs_are_typed_errors_naming_the_file_or_field(train_records, tiny_job, tmp_path):
