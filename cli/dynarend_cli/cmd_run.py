@@ -6,19 +6,11 @@ import argparse
 import sys
 from pathlib import Path
 
+from dynarend_cli.commands import positive_int
+
 __all__ = ["add_run", "run_run"]
 
 STAGES = ("ingest", "keyframe", "augment", "records")
-
-
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, found {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, found {value}")
-    return value
 
 
 def add_run(p: argparse.ArgumentParser) -> None:
@@ -27,7 +19,7 @@ def add_run(p: argparse.ArgumentParser) -> None:
                    help="the job file (see pipelines/ and docs/pipelines.md)")
     p.add_argument("--executor", choices=("local", "ray"), default=None,
                    help="local process pool (default) or Ray (needs the 'ray' extra)")
-    p.add_argument("--workers", type=_positive, default=None, metavar="N",
+    p.add_argument("--workers", type=positive_int, default=None, metavar="N",
                    help="worker processes (local) or CPUs of a local Ray (default: the job's, else all cores)")
     p.add_argument("--address", default=None, metavar="ADDR",
                    help="Ray cluster to connect to, e.g. auto (default: the job's, else start a local Ray)")

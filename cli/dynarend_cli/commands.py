@@ -9,7 +9,8 @@ from pathlib import Path
 SYNTH_FORMATS = ("ros1", "ros2-sqlite", "ros2-mcap", "mcap", "rlbench")
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
+    """Argparse type: an integer >= 1."""
     try:
         value = int(text)
     except ValueError:
@@ -38,7 +39,7 @@ def add_synth(p: argparse.ArgumentParser) -> None:
     """Arguments of ``dynarend synth``."""
     p.add_argument("out", type=Path, help="output folder (recordings + ground_truth/)")
     p.add_argument("--format", required=True, choices=SYNTH_FORMATS, dest="fmt", help="recording format")
-    p.add_argument("--episodes", type=_positive_int, default=1, help="number of episodes (default 1)")
+    p.add_argument("--episodes", type=positive_int, default=1, help="number of episodes (default 1)")
     _add_scene_args(p)
     p.add_argument("--depth-encoding", choices=("16UC1", "32FC1"), default="16UC1",
                    help="ROS depth images: uint16 millimetres (default) or float32 metres")
@@ -192,7 +193,7 @@ def run_ingest(args: argparse.Namespace) -> int:
 def add_augment(p: argparse.ArgumentParser) -> None:
     """Arguments of ``dynarend augment``."""
     p.add_argument("dataset", type=Path, metavar="DATASET", help="dataset with keyframes (dynarend keyframe)")
-    p.add_argument("--trajectories", type=_positive_int, default=4, help="trajectories per keyframe (default 4)")
+    p.add_argument("--trajectories", type=positive_int, default=4, help="trajectories per keyframe (default 4)")
     p.add_argument("--frames", type=int, default=25, help="poses per trajectory (default 25)")
     p.add_argument("--max-angle", type=float, default=30.0, help="largest azimuth/elevation offset, degrees (30)")
     p.add_argument("--generator", default="none",
