@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import resource
 import shutil
 import tempfile
 import time
@@ -61,12 +62,22 @@ def job_file(root: Path, name: str, sources: list[str], args: argparse.Namespace
     return path
 
 
+def cpu_seconds() -> float:
+    """User + system CPU time of this process and its finished children."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+CPU: dict[str, float] = {}
+
+
 def run_ours(job: Path, workers: int) -> tuple[float, object]:
     from dynarend_data.pipeline import RunOptions, load_job, run_job
 
-    t0 = time.perf_counter()
+    c0, t0 = cpu_seconds(), time.perf_counter()
     result = run_job(load_job(job), RunOptions(workers=workers, progress=False))
     wall = time.perf_counter() - t0
+    CPU[job.stem] = cpu_seconds() - c0
     assert result.exit_code == 0, result.report
     return wall, result.report
 
@@ -80,11 +91,12 @@ def run_peer(rec: Path, out: Path, args: argparse.Namespace) -> float:
     from dynarend_data.records.writer import build_records
 
     st = stages(args)
-    t0 = time.perf_counter()
+    c0, t0 = cpu_seconds(), time.perf_counter()
     run_ingest(IngestConfig(), [rec], out / "dataset")
     run_keyframes(KeyframeConfig(), out / "dataset")
     run_augment(AugmentConfig(**st["augment"]), out / "dataset")  # type: ignore[arg-type]
     build_records(RecordsConfig(**st["records"]), out / "dataset", out / "records", workers=2)  # type: ignore[arg-type]
+    CPU["peer"] = cpu_seconds() - c0
     return time.perf_counter() - t0
 
 
@@ -118,11 +130,11 @@ def main() -> None:
         w2, rep2 = run_ours(job_file(root, "w2", ["recordings"], args), 2)
         same = tree(root / "w1" / "records") == tree(root / "w2" / "records")
         one, rep1 = run_ours(job_file(root, "one", [f"recordings/0_{FORMATS[0]}"], args), 1)
-        rows = [("peer: serial stage calls, one dataset", peer), ("ours: dynarend run --workers 1", w1),
-                ("ours: dynarend run --workers 2", w2)]
-        print(f"{'4 recordings':<42} {'wall s':>8}")
-        for name, t in rows:
-            print(f"{name:<42} {t:8.1f}")
+        rows = [("peer: serial stage calls, one dataset", peer, "peer"), ("ours: dynarend run --workers 1", w1, "w1"),
+                ("ours: dynarend run --workers 2", w2, "w2")]
+        print(f"{'4 recordings':<42} {'wall s':>8} {'cpu s':>8} {'cores busy':>10}")
+        for name, t, key in rows:
+            print(f"{name:<42} {t:8.1f} {CPU[key]:8.1f} {CPU[key] / t:10.2f}")
         print(f"speed-up 2 workers over 1: {w1 / w2:.2f}x; over the serial peer: {peer / w2:.2f}x; records of the "
               f"1- and 2-worker runs byte-identical: {same}")
         total = 4 * args.duration
