@@ -310,6 +310,13 @@ def _reference_image(reader: Any, cam: str, k: int, crop: Any) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------ plugins
 
 
+#: Plugins built in this process, one per kind, keyed by :meth:`_Plugins.key`: a long-lived worker (a Ray actor, a
+#: pool process) that augments many recordings with the same configuration loads each model once. Built-ins are
+#: stateless between calls (seeds are per view), so reuse does not change their outputs; a third-party plugin must
+#: be too (docs/plugins.md).
+_PROCESS_PLUGINS: dict[str, tuple[str, Any]] = {}
+
+
 class _Plugins:
     """The configured plugins, built on first use (a fully cached rerun loads no model)."""
 
@@ -342,9 +349,16 @@ class _Plugins:
         from dynarend_data.plugins import create, factory
 
         if kind not in self._made:
-            name, args = self._spec(kind)
-            assert name is not None
-            self._made[kind] = create(kind, name, **self._args(kind, args, factory(kind, name)))
+            key = self.key(kind)
+            hit = _PROCESS_PLUGINS.get(kind)
+            if hit is not None and hit[0] == key:
+                self._made[kind] = hit[1]
+            else:
+                name, args = self._spec(kind)
+                assert name is not None
+                _PROCESS_PLUGINS.pop(kind, None)  # free the previous model before loading another
+                self._made[kind] = create(kind, name, **self._args(kind, args, factory(kind, name)))
+                _PROCESS_PLUGINS[kind] = (key, self._made[kind])
         return self._made[kind]
 
     def key(self, kind: str) -> str:
