@@ -2,18 +2,21 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
-REAL_FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "real"
+#: ../shared/fixtures/real beside the checkout; DYNAREND_REAL_FIXTURES points elsewhere (a clone in another folder).
+REAL_FIXTURES = Path(os.environ.get("DYNAREND_REAL_FIXTURES")
+                     or Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "real")
 
 
 @pytest.fixture(scope="session")
 def real_fixtures() -> Path:
     """The shared real recordings (read-only); fails loudly when they are missing."""
     if not REAL_FIXTURES.is_dir():
-        pytest.fail(f"real fixtures not found at {REAL_FIXTURES}")
+        pytest.fail(f"real fixtures not found at {REAL_FIXTURES} (set DYNAREND_REAL_FIXTURES to their folder)")
     return REAL_FIXTURES
 
 
