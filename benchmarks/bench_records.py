@@ -179,7 +179,7 @@ def main() -> None:
             return time.perf_counter() - t
 
         later = RecordsDataset(rec, decode="numpy")
-        for _ in later:  # the first epoch scans the tar headers; a training run's later epochs reuse the scan
+        for _ in later:  # the first epoch parses the tar headers; a training run's later epochs reuse them
             pass
 
         def read_ours_later_epoch() -> float:
@@ -211,7 +211,7 @@ def main() -> None:
                 for _ in range(args.repeats):
                     tl.append(read_ours_later_epoch())
                     tdl.append(read_dd())
-                rows.append(("warm, later epoch (headers scanned)", statistics.median(tl), statistics.median(tdl)))
+                rows.append(("warm, later epoch (headers parsed)", statistics.median(tl), statistics.median(tdl)))
         print(f"\n3. reader: {n} samples, {total / 1e9:.2f} GB, every member decoded to numpy"
               + ("" if cold else " (drop_caches not permitted: page cache warm only)"))
         for label, ro, rd in rows:

@@ -16,6 +16,10 @@ class ShardEntry(Frozen):
     samples: int = Field(ge=0)
     bytes: int = Field(ge=0)
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    sample_offsets: list[int] | None = Field(
+        None, description="byte offset of each sample's first tar header, then the end of the last sample "
+                          "(samples + 1 entries): readers read a sample without scanning the shard's headers "
+                          "(and scan when the list does not fit the sample count)")
 
 
 class RecordsIndex(Manifest):

@@ -122,18 +122,23 @@ def _pax(data: bytes) -> dict[str, str]:
 
 
 def _tar_members(fh: Any, path: Path) -> Iterator[tuple[str, bytes, int, int]]:
-    """Yield ``(name, typeflag, data offset, size)`` of every tar member, reading headers only.
+    """Yield ``(name, typeflag, data offset, size)`` of every tar member of an open file, reading headers only."""
+    fd = fh.fileno()
+    yield from _tar_headers(lambda pos, n: os.pread(fd, n, pos), fh.seek(0, 2))
 
+
+def _tar_headers(read: Any, file_size: int) -> Iterator[tuple[str, bytes, int, int]]:
+    """Yield ``(name, typeflag, data offset, size)`` of the tar members in ``file_size`` bytes read by ``read``.
+
+    ``read(pos, n)`` returns up to ``n`` bytes at ``pos`` (a file, or a buffer holding one sample's members).
     Handles ustar names with a prefix, PAX extended headers (``path``, ``size``) and GNU long names; checks each
     header's checksum and that every member's data lies inside the file.
     """
-    file_size = fh.seek(0, 2)
-    fd = fh.fileno()
     pos = 0
     long_name: str | None = None
     pax: dict[str, str] = {}
     while True:
-        block = os.pread(fd, 512, pos)  # one syscall per header; member data is never read here
+        block = read(pos, 512)  # one syscall per header of a file; member data is never read here
         if len(block) < 512 or block == _ZERO_BLOCK:
             if 0 < len(block) < 512:
                 raise ValueError(f"truncated tar header at byte {pos}")
@@ -153,7 +158,7 @@ def _tar_members(fh: Any, path: Path) -> Iterator[tuple[str, bytes, int, int]]:
             raise ValueError(f"member at byte {pos}: its {size} bytes run past the end of the {file_size}-byte file")
         pos = data_off + size + (-size) % 512
         if typeflag in (b"x", b"g", b"L", b"K"):
-            data = os.pread(fd, size, data_off)
+            data = read(data_off, size)
             if typeflag == b"x":
                 pax = _pax(data)
             elif typeflag == b"L":
@@ -380,6 +385,8 @@ class RecordsDataset(IterableDataset):
         counts = [s.samples for s in self.index.shards]
         self._starts = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
         self._refs: dict[int, list[_SampleRef]] = {}
+        self._verified: set[int] = set()
+        self._region_refs: dict[tuple[int, int], _SampleRef] = {}
 
     # --------------------------------------------------------------------------------------------- the order
     @property
@@ -440,6 +447,37 @@ class RecordsDataset(IterableDataset):
             self._refs[s] = refs
         return refs
 
+    def _read_region(self, fh: Any, s: int, j: int, offsets: Sequence[int], pool: _BufferPool | None
+                     ) -> tuple[_SampleRef, memoryview]:
+        """Read sample ``j`` of shard ``s`` from its first header to the next sample's (``sample_offsets``)."""
+        path = self.root / self.index.shards[s].name
+        start, end = int(offsets[j]), int(offsets[j + 1])
+        fh.seek(start)
+        region = (pool.get(end - start) if pool is not None else np.empty(end - start, np.uint8)).data
+        if fh.readinto(region) != len(region):
+            raise RecordsError(f"{path}: truncated sample {j} (index.json says it ends at byte {end})")
+        known = self._region_refs.get((s, j))
+        if known is not None:  # parsed in an earlier epoch: the same bytes (the shard is not rewritten in place)
+            return known, region
+        prefix: str | None = None
+        members: list[_Member] = []
+        try:
+            for name, typeflag, offset, size in _tar_headers(lambda p, n: bytes(region[p : p + n]), len(region)):
+                pre, suffix = _check_name(path, name, typeflag)
+                if prefix not in (None, pre):
+                    raise ValueError(f"sample {j} holds members of {prefix!r} and {pre!r}: index.json's "
+                                     f"sample_offsets do not match the shard")
+                prefix = pre
+                members.append(_Member(suffix, start + offset, size))
+        except (ValueError, UnicodeDecodeError) as err:
+            raise RecordsError(f"{path}: sample {j} at bytes {start}-{end}: not a readable tar sample: {err}") from err
+        if prefix is None:
+            raise RecordsError(f"{path}: sample {j} at bytes {start}-{end}: no tar member there (index.json's "
+                               f"sample_offsets do not match the shard)")
+        ref = _SampleRef(prefix, tuple(members))
+        self._region_refs[(s, j)] = ref
+        return ref, region
+
     @staticmethod
     def _verify(path: Path, entry: ShardEntry) -> None:
         size = path.stat().st_size
@@ -458,7 +496,6 @@ class RecordsDataset(IterableDataset):
 
     def _read(self, files: OrderedDict[int, Any], s: int, j: int, g: int, pool: _BufferPool | None = None
               ) -> dict[str, Any]:
-        ref = self._shard_refs(s)[j]
         fh = files.get(s)
         if fh is None:
             fh = open(self.root / self.index.shards[s].name, "rb", buffering=0)  # noqa: SIM115 - closed by the LRU
@@ -468,12 +505,28 @@ class RecordsDataset(IterableDataset):
         else:
             files.move_to_end(s)
         name = self.index.shards[s].name
+        offsets = self.index.shards[s].sample_offsets
+        region: memoryview | None = None
+        if s not in self._refs and offsets is not None and len(offsets) == self.index.shards[s].samples + 1:
+            # The index knows where the sample lies: read it (headers included) in one go and parse its headers
+            # from memory; no scan of the shard's headers (one disk seek per member when the cache is cold).
+            if self.verify and s not in self._verified:
+                self._verify(self.root / name, self.index.shards[s])
+                self._verified.add(s)
+            ref, region = self._read_region(fh, s, j, offsets, pool)
+        else:
+            ref = self._shard_refs(s)[j]
         where = f"{self.root / name}: {ref.prefix}."
         sample: dict[str, Any] = {"__shard__": name, "__index__": g}
         wanted = [m for m in ref.members
                   if self.fields is None or _field(m.suffix) == "meta" or _field(m.suffix) in self.fields]
         if not wanted:
             pass
+        elif region is not None:
+            base = offsets[j] if offsets is not None else 0
+            for m in wanted:
+                rel = m.offset - base
+                sample[_field(m.suffix)] = decode_member(m.suffix, region[rel : rel + m.size], where=where)
         elif len(wanted) == len(ref.members):  # the whole sample: one read, members are slices of one buffer
             start = ref.members[0].offset
             end = ref.members[-1].offset + ref.members[-1].size

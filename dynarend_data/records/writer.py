@@ -788,6 +788,7 @@ class ShardWriter:
         self._hash = hashlib.sha256()
         self._content = 0
         self._samples = 0
+        self._offsets: list[int] = []
 
     def _submit(self, bufs: list[Any]) -> None:
         """Hash ``bufs`` here and hand them to the writer thread (waiting while too many are in flight)."""
@@ -813,6 +814,7 @@ class ShardWriter:
             bufs.append(header)
             bufs.extend(chunks)
         self._submit(bufs)
+        self._offsets.append(self._content)
         self._content += sample.nbytes
         self._samples += 1
         self._plan_end = plan_pos + 1
@@ -833,7 +835,7 @@ class ShardWriter:
         os.replace(self._tmp, final)
         _fsync_dir(self.out)
         entry = ShardEntry(name=final.name, samples=self._samples, bytes=_closed_size(self._content),
-                           sha256=self._hash.hexdigest())
+                           sha256=self._hash.hexdigest(), sample_offsets=[*self._offsets, self._content])
         self.entries.append(entry)
         self.index += 1
         if self.on_shard is not None:

@@ -242,3 +242,52 @@ def test_recycled_buffers_never_overwrite_held_samples(built_records, decode, sh
     for key, rgb in kept_one:
         got = rgb.numpy() if decode == "torch" else rgb
         assert np.array_equal(got, reference[key]["t.rgb"]), key
+
+
+def test_sample_offsets_skip_the_header_scan_and_equal_it(built_records, tmp_path, monkeypatch):
+    """The writer records each sample's byte range; the reader then reads a sample without scanning the shard's
+    tar headers, with the same result as the scan; wrong offsets are an error naming the shard, not garbage."""
+    import shutil
+
+    import dynarend_data.records.reader as reader_mod
+
+    out = built_records[1]
+    index = RecordsIndex.load(out / "index.json")
+    assert all(s.sample_offsets is not None and len(s.sample_offsets) == s.samples + 1 for s in index.shards)
+    # the offsets are where tarfile finds each sample's first member header
+    with tarfile.open(out / index.shards[0].name) as tf:
+        firsts, seen = [], set()
+        for m in tf.getmembers():
+            key = m.name.split(".", 1)[0]
+            if key not in seen:
+                seen.add(key)
+                firsts.append(m.offset)
+    assert firsts == index.shards[0].sample_offsets[:-1]
+
+    scanned = tmp_path / "scanned"
+    shutil.copytree(out, scanned)
+    index.model_copy(update={"shards": [s.model_copy(update={"sample_offsets": None}) for s in index.shards]}).save(
+        scanned / "index.json")
+    by_scan = {s["__key__"]: s for s in RecordsDataset(scanned, decode="numpy", shuffle=True, seed=2)}
+
+    def no_scan(path):
+        raise AssertionError(f"scanned {path}")
+
+    monkeypatch.setattr(reader_mod, "scan_shard", no_scan)
+    for fields in (None, ("t.rgb",)):
+        for s in RecordsDataset(out, decode="numpy", shuffle=True, seed=2, fields=fields, verify=True):
+            ref = by_scan[s["__key__"]]
+            assert set(s) == set(ref) if fields is None else set(s) <= set(ref)
+            for k, v in s.items():
+                if isinstance(v, np.ndarray):
+                    assert np.array_equal(v, ref[k]), k
+    monkeypatch.undo()
+
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    offs = list(index.shards[0].sample_offsets)
+    offs[1] += 512  # the second sample now starts one header late
+    index.model_copy(update={"shards": [index.shards[0].model_copy(update={"sample_offsets": offs}),
+                                        *index.shards[1:]]}).save(bad / "index.json")
+    with pytest.raises(RecordsError, match=r"shard-000000\.tar: sample [01] at bytes"):
+        list(RecordsDataset(bad, decode="numpy"))
