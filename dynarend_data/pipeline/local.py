@@ -93,11 +93,15 @@ class LocalExecutor:
                 continue
             except (EOFError, OSError):  # the manager went away
                 return
-            with self._lock:
-                if ev[0] == "start":
-                    self._running[ev[1]] = ev[2]
-            if self.on_event is not None:
-                self.on_event(ev)
+            self._handle(ev)
+
+    def _handle(self, ev: Event) -> None:
+        """Record a task start and pass the event on."""
+        with self._lock:
+            if ev[0] == "start":
+                self._running[ev[1]] = ev[2]
+        if self.on_event is not None:
+            self.on_event(ev)
 
     def _drain(self, q: Any) -> None:
         """Handle events still queued (the reader may lag behind a pool that just broke)."""
@@ -106,11 +110,7 @@ class LocalExecutor:
                 ev: Event = q.get_nowait()
             except (_queue.Empty, EOFError, OSError):
                 return
-            with self._lock:
-                if ev[0] == "start":
-                    self._running[ev[1]] = ev[2]
-            if self.on_event is not None:
-                self.on_event(ev)
+            self._handle(ev)
 
     def run(self, tasks: list[TaskSpec]) -> list[RecordingRun]:
         """Run ``tasks``; return one run per task (in the order they finished)."""
