@@ -116,6 +116,7 @@ def frame_grid(reader: Any, frames: Sequence[int], out: Path, *, cell_width: int
 
 def _episode_pages(ep_dir: Path, dataset: Path, tmp: Path) -> EpisodeSummary:
     from dynarend_data.augment.contact import contact_sheet
+    from dynarend_data.formats import AugmentTrajectory
     from dynarend_data.ingest.store import EpisodeReader
     from dynarend_data.keyframes.plot import plot_episode
 
@@ -130,13 +131,12 @@ def _episode_pages(ep_dir: Path, dataset: Path, tmp: Path) -> EpisodeSummary:
     rel = f"{reader.id}/frames.png"
     frame_grid(reader, frames, tmp / rel)
     summary.images.append((caption, rel))
-    if reader.state().get("ee_pose") is not None or "joint_pos" in reader.state():
-        rel = f"{reader.id}/timeline.png"
-        try:
-            plot_episode(ep_dir, tmp / rel)
-            summary.images.append(("keyframe timeline", rel))
-        except DynarendError as err:
-            info["timeline_error"] = str(err)
+    rel = f"{reader.id}/timeline.png"
+    try:
+        plot_episode(ep_dir, tmp / rel)
+        summary.images.append(("keyframe timeline", rel))
+    except DynarendError as err:  # e.g. an episode without robot state: the page says why there is no timeline
+        info["timeline_error"] = str(err)
     aug_root = dataset / "augment" / reader.id
     if aug_root.is_dir():
         base_cam = reader.cameras[0]
@@ -145,8 +145,6 @@ def _episode_pages(ep_dir: Path, dataset: Path, tmp: Path) -> EpisodeSummary:
             rel = f"{reader.id}/augment/{kf_dir.name}.png"
             try:
                 base = None
-                from dynarend_data.formats import AugmentTrajectory
-
                 first = next((t for t in sorted(kf_dir.iterdir()) if (t / AugmentTrajectory.FILENAME).exists()), None)
                 if first is not None:
                     base_cam = AugmentTrajectory.load(first / AugmentTrajectory.FILENAME).base_camera
