@@ -8,7 +8,8 @@
   the ground-truth position, and at the predicted one when ``predict=True``).
 
 Inputs (a dict, see :mod:`dynarend_data.train.data`): ``points (B, N, 3)`` base frame, ``colors (B, N, 3)`` in
-[0, 1], ``point_valid (B, N) bool``, ``lang (B, L, Dl)``, ``lang_valid (B, L) bool``; pretraining adds
+[0, 1], ``point_valid (B, N) bool``, ``lang (B, L, Dl)``, ``lang_valid (B, L) bool``, ``proprio (B, P)`` (with
+``model.proprio``); pretraining adds
 ``t_origins, t_dirs, k_origins, k_dirs (B, R, 3)``; finetuning ``action_pos (B, 3)``.
 """
 
@@ -32,9 +33,12 @@ from dynarend_data.model.triplane import (
     tokens_to_planes,
 )
 
-__all__ = ["DynaRend", "Planes", "parameter_counts"]
+__all__ = ["PROPRIO_DIMS", "DynaRend", "Planes", "parameter_counts"]
 
 Planes = tuple[Tensor, Tensor, Tensor]
+
+#: Width of the proprioceptive input per ``ModelConfig.proprio`` (``gripper``: the open state as -1 / +1).
+PROPRIO_DIMS = {"none": 0, "gripper": 1}
 
 
 class DynaRend(nn.Module):
@@ -62,9 +66,14 @@ class DynaRend(nn.Module):
         kw: dict[str, Any] = dict(qk_norm=cfg.qk_norm, theta=cfg.rope_theta)
         self.recon = TriplaneTransformer(C, cfg.recon_layers, cfg.heads, cfg.mlp_hidden, ld, cfg.grid, **kw)
         self.pred = TriplaneTransformer(C, cfg.pred_layers, cfg.heads, cfg.mlp_hidden, ld, cfg.grid, **kw)
-        self.render_head = RenderHead(C, cfg.render_width, cfg.render_layers, cfg.semantic_dim)
+        self.render_head = RenderHead(C, cfg.render_width, cfg.render_layers, cfg.semantic_dim, cfg.density_scale)
         self.action = ActionDecoder(C, cfg.action_hidden, cfg.grid, cfg.heatmap_res, cfg.rotation_bins)
+        p_dim = PROPRIO_DIMS[cfg.proprio]
+        self.proprio: nn.Linear | None = nn.Linear(p_dim, C) if p_dim else None
         self.apply(_init)
+        if self.proprio is not None:  # starts as "no input": a checkpoint trained without it behaves the same
+            nn.init.zeros_(self.proprio.weight)
+            nn.init.zeros_(self.proprio.bias)
 
     # ------------------------------------------------------------------------------------------------ encoder
     def triplane(self, points: Tensor, colors: Tensor, valid: Tensor) -> Tensor:
@@ -81,6 +90,10 @@ class DynaRend(nn.Module):
         if mask_ratio > 0:
             tok, mask = self.masker(tok, mask_ratio, generator)
         tok = tok + self.plane_embed.repeat_interleave(n * n, dim=0).to(tok.dtype)
+        if self.proprio is not None:
+            if "proprio" not in batch:
+                raise ValueError(f"batch: model.proprio is {self.cfg.proprio!r}, but the batch has no 'proprio'")
+            tok = tok + self.proprio(batch["proprio"].to(tok.dtype)).unsqueeze(1)
         lang, lang_valid = batch["lang"], batch["lang_valid"]
         now = self.recon(tok, lang, lang_valid)
         fut = self.pred(now, lang, lang_valid)
@@ -139,8 +152,11 @@ def parameter_counts(model: DynaRend) -> dict[str, int]:
     Keys: ``point_encoder``, ``mask_token``, ``plane_embed``, ``recon``, ``pred``, ``render_head``, ``action``,
     ``total``.
     """
-    parts = {"point_encoder": model.point_encoder, "mask_token": model.masker, "recon": model.recon,
-             "pred": model.pred, "render_head": model.render_head, "action": model.action}
+    parts: dict[str, nn.Module] = {"point_encoder": model.point_encoder, "mask_token": model.masker,
+                                   "recon": model.recon, "pred": model.pred, "render_head": model.render_head,
+                                   "action": model.action}
+    if model.proprio is not None:
+        parts["proprio"] = model.proprio
     out = {k: sum(p.numel() for p in m.parameters()) for k, m in parts.items()}
     out["plane_embed"] = model.plane_embed.numel()
     out["total"] = sum(p.numel() for p in model.parameters())

@@ -142,6 +142,9 @@ def prepare_sample(s: dict[str, Any], cfg: PrepConfig, epoch: int) -> dict[str, 
     out["action_quat"] = quat.astype(np.float32)
     out["rot_bins"] = quat_to_bins(quat, cfg.rotation_bin_deg)
     out["gripper"] = np.int64(float(s["action.gripper_open"].reshape(-1)[0]) > 0.5)
+    if "state.gripper_open" in s:  # the model's ``proprio = gripper`` input: open +1, closed -1
+        out["proprio"] = np.array([1.0 if float(s["state.gripper_open"].reshape(-1)[0]) > 0.5 else -1.0],
+                                  np.float32)
     if cfg.phase == "pretrain":
         vt = int(rng.integers(0, s["t.rgb"].shape[0]))
         vk = int(rng.integers(0, s["k.rgb"].shape[0]))

@@ -160,9 +160,15 @@ def _first_sample(ds: RecordsDataset) -> dict[str, Any]:
     raise TrainError(f"{ds.root}: the records hold no sample")
 
 
-def build_model(job: TrainJob, ds: RecordsDataset | None, device: torch.device) -> tuple[DynaRend, Language]:
-    """The model of ``job`` (semantic head sized from the records' teacher features) and its language encoder."""
+def build_model(job: TrainJob, ds: RecordsDataset | None, device: torch.device,
+                update: dict[str, Any] | None = None) -> tuple[DynaRend, Language]:
+    """The model of ``job`` (semantic head sized from the records' teacher features) and its language encoder.
+
+    ``update``: model fields set over the job's (a resumed run saved before a field existed keeps its old value).
+    """
     cfg = job.model_cfg()
+    if update:
+        cfg = cfg.model_copy(update=update)
     if ds is not None and job.train.phase == "pretrain":
         s = _first_sample(ds)
         feats = sorted(k for k in s if k.startswith("k.features."))
@@ -322,8 +328,15 @@ def train(job: TrainJob, records: Path, run: Path, *, steps: int | None = None, 
         missing = [f for f in FIELDS if f not in first]
         if missing:
             raise TrainError(f"{records}: samples lack {missing} (records built with input = 'points' needed)")
+        # a run saved before ``model.proprio`` existed has no proprioceptive input: resume it as it was
+        legacy: dict[str, Any] = {}
+        if resume and "proprio" not in read_state(find_checkpoint(run)).get("model_config", {"proprio": None}):
+            legacy = {"proprio": "none"}
+        if legacy.get("proprio", job.model_cfg().proprio) == "gripper" and "state.gripper_open" not in first:
+            raise TrainError(f"{records}: samples lack 'state.gripper_open' (model.proprio = 'gripper' needs the "
+                             f"current gripper state; rebuild the records, or set model.proprio: none)")
         torch.manual_seed(tc.seed)
-        model, lang = build_model(job, ds, device)
+        model, lang = build_model(job, ds, device, legacy)
         cfg = model.cfg
         semantic = cfg.semantic_dim > 0
         counts = parameter_counts(model)

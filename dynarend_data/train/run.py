@@ -32,7 +32,8 @@ def load_run_model(run: Path, device: str = "cpu") -> tuple[Any, Any, Any, dict[
     state = read_state(ck)
     try:
         job = TrainJob.from_dict(state["job"], source=str(ck / "state.json"))
-        cfg = ModelConfig(**state["model_config"])
+        # a run saved before the ``proprio`` field existed has no proprioceptive input
+        cfg = ModelConfig(**{"proprio": "none", **state["model_config"]})
     except (KeyError, TypeError, ValueError) as err:
         raise TrainError(f"{ck / 'state.json'}: field 'job' / 'model_config': not a usable config: {err}") from err
     dev = torch.device(device)

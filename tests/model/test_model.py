@@ -35,7 +35,7 @@ def _batch(cfg, B=2, N=300, R=8, seed=0):
                 lang=torch.randn(B, 5, cfg.language_dim, generator=g),
                 lang_valid=torch.tensor([[True] * 5, [True] * 3 + [False] * 2])[:B],
                 t_origins=origin.expand(B, R, 3), t_dirs=dirs, k_origins=origin.expand(B, R, 3), k_dirs=dirs,
-                action_pos=LO + torch.rand(B, 3, generator=g) * (HI - LO))
+                action_pos=LO + torch.rand(B, 3, generator=g) * (HI - LO), proprio=torch.tensor([[1.0], [-1.0]])[:B])
 
 
 def test_gradient_reaches_every_parameter_in_both_phases():
@@ -173,7 +173,8 @@ def _expected_paper_params(cfg):
     h, s = cfg.action_hidden, cfg.heatmap_res // cfg.grid
     act = (C * h * 9 + h) + lin(h, h * s * s) + (h * 9 + 1) + lin(C, h) + lin(h, h) + lin(h, 3 * cfg.rotation_bins + 2)
     return {"point_encoder": pe, "recon": enc(cfg.recon_layers), "pred": enc(cfg.pred_layers), "render_head": head,
-            "action": act, "mask_token": C, "plane_embed": 3 * C}
+            "action": act, "mask_token": C, "plane_embed": 3 * C,
+            "proprio": lin(1, C) if cfg.proprio == "gripper" else 0}
 
 
 def test_paper_preset_parameter_count_and_one_cpu_step():
@@ -185,7 +186,7 @@ def test_paper_preset_parameter_count_and_one_cpu_step():
     counts = parameter_counts(model)
     exp = _expected_paper_params(cfg)
     for k, v in exp.items():
-        assert counts[k] == v, k
+        assert counts.get(k, 0) == v, k
     assert counts["total"] == sum(exp.values())
     b = _batch(cfg, B=1, N=200, R=4)
     out = model(b, mode="pretrain", generator=torch.Generator().manual_seed(0))
@@ -224,3 +225,25 @@ def test_bad_model_config_is_a_config_error_naming_the_field():
         model_config("huge")
     with pytest.raises(ConfigError, match="heatmap_res"):
         model_config("tiny", heatmap_res=60)
+
+
+def test_proprio_input_starts_as_no_input_and_then_changes_the_output():
+    """``proprio = gripper`` (RVT / PerAct practice) adds a zero-initialised projection of the gripper state to every
+    token: at initialisation (and after loading a checkpoint trained without it) the model ignores it; once its
+    weights move, the open and closed states give different triplanes; a batch without it is an error."""
+    cfg = model_config("tiny", coarse_samples=8, fine_depth_samples=4, fine_uniform_samples=4)
+    model = DynaRend(cfg).eval()
+    b = _batch(cfg)
+    flipped = {**b, "proprio": -b["proprio"]}
+    with torch.no_grad():
+        a = model(b, mode="finetune")["heatmaps"]
+        assert torch.equal(a, model(flipped, mode="finetune")["heatmaps"])
+        old = DynaRend(cfg.model_copy(update={"proprio": "none"})).eval()
+        missing, unexpected = model.load_state_dict(old.state_dict(), strict=False)
+        assert sorted(missing) == ["proprio.bias", "proprio.weight"] and not unexpected
+        b_old = {k: v for k, v in b.items() if k != "proprio"}
+        assert torch.allclose(old(b_old, mode="finetune")["heatmaps"], model(b, mode="finetune")["heatmaps"])
+        model.proprio.weight.fill_(0.5)
+        assert not torch.allclose(model(b, mode="finetune")["heatmaps"], model(flipped, mode="finetune")["heatmaps"])
+    with pytest.raises(ValueError, match="proprio"):
+        model(b_old, mode="finetune")

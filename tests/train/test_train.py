@@ -37,6 +37,22 @@ def test_resume_repeats_the_uninterrupted_run_exactly(train_records, tiny_job, t
     assert (tmp_path / "b/checkpoints/step_00000004/model.safetensors").is_file()
 
 
+def test_a_run_saved_before_the_proprio_field_resumes_and_loads_as_it_was(train_records, tiny_job, tmp_path):
+    legacy = tiny_job(steps=4, checkpoint_every=2, eval_samples=1)
+    no_prop = legacy.model_copy(update={"model": {**legacy.model, "proprio": "none"}})
+    train(no_prop, train_records, tmp_path / "r", stop_after=2, log=lambda _m: None)
+    st_file = tmp_path / "r/checkpoints/step_00000002/state.json"
+    st = json.loads(st_file.read_text())
+    del st["model_config"]["proprio"]
+    st["job"]["model"].pop("proprio")
+    st_file.write_text(json.dumps(st))  # what a run written before the field existed holds
+    rep = train(legacy, train_records, tmp_path / "r", resume=True, log=lambda _m: None)
+    assert rep.steps == 4 and "proprio" not in rep.parameters
+    from dynarend_data.train.run import load_run_model
+
+    assert load_run_model(tmp_path / "r")[0].cfg.proprio == "none"
+
+
 def test_batch_order_does_not_depend_on_workers(train_records):
     ds = open_records(train_records)
     pos = split_positions(ds.total_samples, 10)[0]
@@ -157,3 +173,11 @@ def test_ddp_with_gloo_and_two_processes(train_records, tmp_path):
     assert state["data"]["samples"] == 2 * 2 * 2
     run = json.loads((tmp_path / "run/run.json").read_text())
     assert run["world_size"] == 2
+
+
+@pytest.mark.parametrize("name", ["train_tiny.yaml", "finetune_tiny.yaml", "train_paper.yaml"])
+def test_shipped_configs_load(name):
+    job = TrainJob.load(Path(__file__).resolve().parents[2] / "configs" / name)
+    cfg = job.model_cfg()
+    assert cfg.proprio == "gripper"
+    assert job.train.phase == ("finetune" if name.startswith("finetune") else "pretrain")
