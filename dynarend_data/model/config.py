@@ -48,7 +48,6 @@ class ModelConfig(BaseModel):
         action_hidden: hidden width of the action decoder's convolutions and MLP.
         rotation_bin_deg: Euler angle bin width in degrees (360 must be a multiple).
         heatmap_sigma: standard deviation in heatmap pixels of the Gaussian translation target (RVT: 1.5).
-        density_scale: factor on the render head's softplus density (units: 1 / metre per unit of the softplus).
         proprio: proprioceptive input added to every triplane token before E_recon: ``gripper`` (the current
             gripper open state, as RVT / PerAct / GNFactor give their policies) or ``none`` (the paper's text:
             points and language only). Its projection starts at zero, so a checkpoint without it loads unchanged.
@@ -80,7 +79,6 @@ class ModelConfig(BaseModel):
     fine_uniform_mode: Literal["importance", "stratified"] = "importance"
     depth_std: float = Field(0.01, gt=0)
     background: float = Field(0.0, ge=0.0, le=1.0)
-    density_scale: float = Field(1.0, gt=0)
     proprio: Literal["none", "gripper"] = "gripper"
     semantic_dim: int = Field(0, ge=0)
     heatmap_res: int = Field(64, ge=2)

@@ -66,7 +66,7 @@ class DynaRend(nn.Module):
         kw: dict[str, Any] = dict(qk_norm=cfg.qk_norm, theta=cfg.rope_theta)
         self.recon = TriplaneTransformer(C, cfg.recon_layers, cfg.heads, cfg.mlp_hidden, ld, cfg.grid, **kw)
         self.pred = TriplaneTransformer(C, cfg.pred_layers, cfg.heads, cfg.mlp_hidden, ld, cfg.grid, **kw)
-        self.render_head = RenderHead(C, cfg.render_width, cfg.render_layers, cfg.semantic_dim, cfg.density_scale)
+        self.render_head = RenderHead(C, cfg.render_width, cfg.render_layers, cfg.semantic_dim)
         self.action = ActionDecoder(C, cfg.action_hidden, cfg.grid, cfg.heatmap_res, cfg.rotation_bins)
         p_dim = PROPRIO_DIMS[cfg.proprio]
         self.proprio: nn.Linear | None = nn.Linear(p_dim, C) if p_dim else None

@@ -95,9 +95,8 @@ class RenderHead(nn.Module):
     ``d`` the unit view direction. An input projection exists only when ``C != render_width``.
     """
 
-    def __init__(self, in_dim: int, width: int, layers: int, semantic_dim: int, density_scale: float = 1.0) -> None:
+    def __init__(self, in_dim: int, width: int, layers: int, semantic_dim: int) -> None:
         super().__init__()
-        self.density_scale = float(density_scale)
         self.inp: nn.Module = nn.Identity() if in_dim == width else nn.Linear(in_dim, width)
         self.blocks = nn.Sequential(*[_ResBlock(width) for _ in range(layers)])
         self.density = nn.Linear(width, 1)
@@ -107,7 +106,7 @@ class RenderHead(nn.Module):
     def forward(self, feats: Tensor, viewdir: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
         """``feats (..., C)``, ``viewdir (..., 3)`` -> ``sigma (...)``, ``rgb (..., 3)``, ``sem (..., C')``."""
         h = self.blocks(self.inp(feats))
-        sigma = F.softplus(self.density(h)).squeeze(-1) * self.density_scale
+        sigma = F.softplus(self.density(h)).squeeze(-1)
         hd = torch.cat([h, viewdir.to(h.dtype)], dim=-1)
         rgb = torch.sigmoid(self.rgb(hd))
         sem = self.semantic(hd) if self.semantic is not None else None
