@@ -42,7 +42,7 @@ def main() -> None:
                  point_valid=torch.ones(B, N, dtype=torch.bool, device=dev),
                  lang=torch.randn(B, cfg.language_max_tokens, cfg.language_dim, device=dev, generator=g),
                  lang_valid=torch.ones(B, cfg.language_max_tokens, dtype=torch.bool, device=dev),
-                 t_origins=o, t_dirs=d, k_origins=o, k_dirs=d)
+                 t_origins=o, t_dirs=d, k_origins=o, k_dirs=d, proprio=torch.ones(B, 1, device=dev))
     amp = dev.type == "cuda"
     times = []
     for i in range(a.steps + 1):

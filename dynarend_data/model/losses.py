@@ -7,7 +7,7 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["abs_rel", "masked_mse", "psnr", "silog"]
+__all__ = ["abs_rel", "masked_mse", "psnr", "silog", "termination"]
 
 
 def masked_mse(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
@@ -30,6 +30,26 @@ def silog(pred: Tensor, target: Tensor, mask: Tensor, *, variance_focus: float =
     g = torch.log(pred[m].clamp_min(eps)) - torch.log(target[m])
     d = (g**2).mean() - variance_focus * g.mean() ** 2
     return scale * torch.sqrt(d.clamp_min(0.0) + eps)
+
+
+def termination(weights: Tensor, t: Tensor, target: Tensor, mask: Tensor, *, sigma: float = 0.02,
+                eps: float = 1e-5) -> Tensor:
+    """Ray-termination loss of depth-supervised NeRF (DS-NeRF, Deng et al. 2022) over the masked rays.
+
+    Cross-entropy ``-sum_i q_i log(w_i + eps)`` between the compositing weights ``w (..., S)`` at samples
+    ``t (..., S)`` and ``q``, a Gaussian of standard deviation ``sigma`` (metres along the ray parameter, i.e. camera
+    z) around the measured depth ``target (...)``, discretised on the same intervals (``q_i ~ g(t_i) d_i``). Unlike a
+    loss on the expected depth, which a weight spread evenly around the surface also satisfies, it asks for the
+    weight *at* the surface.
+    """
+    m = mask & (target > 0)
+    if not bool(m.any()):
+        return weights.sum() * 0.0
+    w, tt, d = weights[m].float(), t[m].float(), target[m].float().unsqueeze(-1)
+    width = torch.cat([tt[:, 1:] - tt[:, :-1], tt[:, -1:] - tt[:, -2:-1]], dim=-1).clamp_min(0.0)
+    q = torch.exp(-0.5 * ((tt - d) / sigma) ** 2) * width
+    q = q / q.sum(dim=-1, keepdim=True).clamp_min(1e-12)
+    return -(q * torch.log(w + eps)).sum(dim=-1).mean()
 
 
 def psnr(pred: Tensor, target: Tensor, mask: Tensor) -> float:

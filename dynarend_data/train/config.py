@@ -16,6 +16,7 @@ class LossWeights(BaseModel):
     SiLog(depth)``; finetuning ``trans * CE + rot * CE + gripper * CE``.
 
     ``coarse`` weights the coarse rendering pass against the fine one (pixelNeRF / GNFactor sum both).
+    ``termination`` weights DS-NeRF's ray-termination loss against the target depth (0 = off: the paper's losses).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -29,6 +30,7 @@ class LossWeights(BaseModel):
     trans: float = Field(1.0, ge=0)
     rot: float = Field(1.0, ge=0)
     gripper: float = Field(1.0, ge=0)
+    termination: float = Field(0.0, ge=0)
 
 
 class TrainConfig(BaseModel):
@@ -43,6 +45,7 @@ class TrainConfig(BaseModel):
             ``batch_size * world_size``).
         lr: peak learning rate (paper 1e-4), reached after ``warmup_steps`` of linear warm-up, then cosine decay to
             ``min_lr``.
+        head_lr_scale: learning-rate factor of the render head and the action decoder (1 = one rate for all).
         weight_decay: AdamW weight decay (not applied to biases, norms, embeddings and the mask token).
         betas: AdamW betas.
         grad_clip: gradient norm clip (0 = off).
@@ -76,6 +79,7 @@ class TrainConfig(BaseModel):
     lr: float = Field(1e-4, gt=0)
     min_lr: float = Field(0.0, ge=0)
     warmup_steps: int = Field(1000, ge=0)
+    head_lr_scale: float = Field(1.0, gt=0)
     weight_decay: float = Field(0.05, ge=0)
     betas: tuple[float, float] = (0.9, 0.999)
     grad_clip: float = Field(1.0, ge=0)

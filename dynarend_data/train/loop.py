@@ -27,7 +27,7 @@ from dynarend_data.formats.train import TrainJob
 from dynarend_data.model.action import heatmap_targets, translation_ce
 from dynarend_data.model.config import ModelConfig
 from dynarend_data.model.dynarend import DynaRend, parameter_counts
-from dynarend_data.model.losses import abs_rel, masked_mse, psnr, silog
+from dynarend_data.model.losses import abs_rel, masked_mse, psnr, silog, termination
 from dynarend_data.records.reader import RecordsDataset
 from dynarend_data.train.checkpoint import (
     find_checkpoint,
@@ -41,6 +41,9 @@ from dynarend_data.train.eval import EvalResult, evaluate
 
 __all__ = ["ENCODER_FIELDS", "Language", "MetricsLog", "TrainReport", "build_model", "compute_losses", "lr_at",
            "open_records", "split_positions", "train"]
+
+#: Parameters ``train.head_lr_scale`` applies to: the render head and the action decoder.
+HEAD_PREFIXES = ("render_head.", "action.")
 
 #: Model fields that define the encoder's weights: a finetune's ``init_from`` must agree on them.
 ENCODER_FIELDS = ("workspace_min", "workspace_max", "grid", "point_hidden", "width", "heads", "recon_layers",
@@ -197,6 +200,10 @@ def compute_losses(model: DynaRend, out: dict[str, Any], batch: dict[str, Any], 
                 l_depth = silog(o.depth, batch[f"{branch}_depth"], valid, variance_focus=tc.silog_variance_focus,
                                 scale=tc.silog_scale)
                 loss = w.rgb * l_rgb + w.depth * l_depth
+                if w.termination > 0:
+                    l_term = termination(o.weights, o.t, batch[f"{branch}_depth"], valid)
+                    loss = loss + w.termination * l_term
+                    terms[f"{name}_term_{pname}"] = float(l_term.detach())
                 if o.semantic is not None and f"{branch}_sem" in batch:
                     l_sem = masked_mse(o.semantic, batch[f"{branch}_sem"].float(), batch[f"{branch}_sem_valid"])
                     loss = loss + w.sem * l_sem
@@ -235,13 +242,19 @@ def _optimizer(model: DynaRend, phase: str, tc: Any) -> torch.optim.Optimizer:
         p.requires_grad_(n in params)
     if phase == "pretrain" and model.cfg.mask_ratio == 0:
         model.masker.mask_token.requires_grad_(False)
-    decay: list[torch.nn.Parameter] = []
-    no_decay: list[torch.nn.Parameter] = []
+    scaled = tc.head_lr_scale != 1.0
+    buckets: dict[tuple[bool, bool], list[torch.nn.Parameter]] = {(h, d): [] for h in (False, True)
+                                                                  for d in (True, False)}
     for n, p in params.items():
         if not p.requires_grad:
             continue
-        (no_decay if p.ndim < 2 or "embed" in n or "mask_token" in n else decay).append(p)
-    groups = [{"params": decay, "weight_decay": tc.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+        head = scaled and n.startswith(HEAD_PREFIXES)
+        buckets[(head, not (p.ndim < 2 or "embed" in n or "mask_token" in n))].append(p)
+    groups: list[dict[str, Any]] = [{"params": buckets[(False, True)], "weight_decay": tc.weight_decay},
+                                    {"params": buckets[(False, False)], "weight_decay": 0.0}]
+    if scaled:  # two more groups only then: checkpoints of runs without it keep their two groups
+        groups += [{"params": buckets[(True, True)], "weight_decay": tc.weight_decay, "lr_scale": tc.head_lr_scale},
+                   {"params": buckets[(True, False)], "weight_decay": 0.0, "lr_scale": tc.head_lr_scale}]
     return torch.optim.AdamW(groups, lr=tc.lr, betas=tc.betas)
 
 
@@ -412,7 +425,8 @@ def train(job: TrainJob, records: Path, run: Path, *, steps: int | None = None, 
             for _ep, b, batch in loader:
                 step += 1
                 for g in optimizer.param_groups:
-                    g["lr"] = lr_at(step, lr=tc.lr, min_lr=tc.min_lr, warmup=tc.warmup_steps, total=tc.steps)
+                    g["lr"] = g.get("lr_scale", 1.0) * lr_at(step, lr=tc.lr, min_lr=tc.min_lr,
+                                                             warmup=tc.warmup_steps, total=tc.steps)
                 batch = _to(batch, device)
                 batch["lang"], batch["lang_valid"] = lang(batch["instruction"])
                 gen = torch.Generator(device=device)

@@ -14,7 +14,7 @@ from dynarend_data.model.action import (
 )
 from dynarend_data.model.config import model_config
 from dynarend_data.model.dynarend import DynaRend, parameter_counts
-from dynarend_data.model.losses import masked_mse, silog
+from dynarend_data.model.losses import masked_mse, silog, termination
 from dynarend_data.model.render import composite, ray_box, render_rays
 from dynarend_data.model.transformer import Rope3, rope_sections, triplane_positions
 from dynarend_data.model.triplane import TriplaneMasker, points_to_triplane, voxel_max_pool
@@ -216,6 +216,23 @@ def test_losses():
     assert float(silog(p, 2 * p, torch.ones(3, dtype=torch.bool), variance_focus=0.0)) == \
         pytest.approx(10 * math.log(2), rel=1e-3)
     assert float(masked_mse(torch.zeros(2, 3), torch.ones(2, 3), torch.tensor([True, False]))) == 1.0
+
+
+def test_termination_loss_prefers_weight_at_the_measured_depth():
+    t = torch.linspace(0.5, 1.5, 64).expand(2, 64)
+    at = torch.exp(-0.5 * ((t - 1.0) / 0.02) ** 2)
+    at = at / at.sum(-1, keepdim=True)  # the weight where the Gaussian target puts it
+    off = torch.zeros(2, 64)
+    off[:, 10] = 1.0  # t = 0.659
+    spread = torch.full((2, 64), 1 / 64)
+    d = torch.tensor([1.0, 1.0])
+    m = torch.ones(2, dtype=torch.bool)
+    l_at, l_off, l_spread = (float(termination(w, t, d, m)) for w in (at, off, spread))
+    # the entropy of the target (~1.3), -log(1/64) = 4.2, -log(1e-5) = 11.5 (no weight near the surface)
+    assert l_at < 2.0 < 4.0 < l_spread < 4.3 < 11.0 < l_off
+    # rays without a measured depth or outside the mask do not count
+    assert float(termination(off, t, torch.tensor([1.0, 0.0]), torch.tensor([False, True]))) == 0.0
+    assert float(termination(at, t, d, torch.tensor([True, False]))) == pytest.approx(l_at)
 
 
 def test_bad_model_config_is_a_config_error_naming_the_field():
