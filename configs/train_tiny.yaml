@@ -1,16 +1,19 @@
 # dynarend train RECORDS --config configs/train_tiny.yaml --out runs/tiny
-# The tiny preset: the paper's structure, narrow enough to train on a CPU in minutes.
+# The tiny preset: the paper's structure, narrow enough to train on a CPU in minutes (600 steps: ~4-8 min).
 format: dynarend.train
 format_version: 1
 preset: tiny
 model: {}                      # ModelConfig fields over the preset (docs/trainer.md); tiny masks 0.25
 train:
   phase: pretrain              # then: --phase finetune --init runs/tiny
-  steps: 300
+  steps: 600
   batch_size: 4
   lr: 0.002
   warmup_steps: 20
   rays_per_view: 128           # the paper's 32 is per sample at batch 256
+  # DS-NeRF's ray-termination loss (not in the paper's list, off in train_paper.yaml): puts the density at the
+  # measured surface within a few hundred steps; 600 steps: 24.4 dB vs 23.8 dB without it (BENCHMARKS.md).
+  losses: {termination: 0.01}
   log_every: 25
   eval_every: 100
   eval_samples: 8

@@ -45,7 +45,6 @@ class TrainConfig(BaseModel):
             ``batch_size * world_size``).
         lr: peak learning rate (paper 1e-4), reached after ``warmup_steps`` of linear warm-up, then cosine decay to
             ``min_lr``.
-        head_lr_scale: learning-rate factor of the render head and the action decoder (1 = one rate for all).
         weight_decay: AdamW weight decay (not applied to biases, norms, embeddings and the mask token).
         betas: AdamW betas.
         grad_clip: gradient norm clip (0 = off).
@@ -79,7 +78,6 @@ class TrainConfig(BaseModel):
     lr: float = Field(1e-4, gt=0)
     min_lr: float = Field(0.0, ge=0)
     warmup_steps: int = Field(1000, ge=0)
-    head_lr_scale: float = Field(1.0, gt=0)
     weight_decay: float = Field(0.05, ge=0)
     betas: tuple[float, float] = (0.9, 0.999)
     grad_clip: float = Field(1.0, ge=0)

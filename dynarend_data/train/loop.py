@@ -42,9 +42,6 @@ from dynarend_data.train.eval import EvalResult, evaluate
 __all__ = ["ENCODER_FIELDS", "Language", "MetricsLog", "TrainReport", "build_model", "compute_losses", "lr_at",
            "open_records", "split_positions", "train"]
 
-#: Parameters ``train.head_lr_scale`` applies to: the render head and the action decoder.
-HEAD_PREFIXES = ("render_head.", "action.")
-
 #: Model fields that define the encoder's weights: a finetune's ``init_from`` must agree on them.
 ENCODER_FIELDS = ("workspace_min", "workspace_max", "grid", "point_hidden", "width", "heads", "recon_layers",
                   "pred_layers", "mlp_ratio", "qk_norm", "language", "language_model", "language_dim",
@@ -242,19 +239,13 @@ def _optimizer(model: DynaRend, phase: str, tc: Any) -> torch.optim.Optimizer:
         p.requires_grad_(n in params)
     if phase == "pretrain" and model.cfg.mask_ratio == 0:
         model.masker.mask_token.requires_grad_(False)
-    scaled = tc.head_lr_scale != 1.0
-    buckets: dict[tuple[bool, bool], list[torch.nn.Parameter]] = {(h, d): [] for h in (False, True)
-                                                                  for d in (True, False)}
+    decay: list[torch.nn.Parameter] = []
+    no_decay: list[torch.nn.Parameter] = []
     for n, p in params.items():
         if not p.requires_grad:
             continue
-        head = scaled and n.startswith(HEAD_PREFIXES)
-        buckets[(head, not (p.ndim < 2 or "embed" in n or "mask_token" in n))].append(p)
-    groups: list[dict[str, Any]] = [{"params": buckets[(False, True)], "weight_decay": tc.weight_decay},
-                                    {"params": buckets[(False, False)], "weight_decay": 0.0}]
-    if scaled:  # two more groups only then: checkpoints of runs without it keep their two groups
-        groups += [{"params": buckets[(True, True)], "weight_decay": tc.weight_decay, "lr_scale": tc.head_lr_scale},
-                   {"params": buckets[(True, False)], "weight_decay": 0.0, "lr_scale": tc.head_lr_scale}]
+        (no_decay if p.ndim < 2 or "embed" in n or "mask_token" in n else decay).append(p)
+    groups = [{"params": decay, "weight_decay": tc.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
     return torch.optim.AdamW(groups, lr=tc.lr, betas=tc.betas)
 
 
@@ -425,8 +416,7 @@ def train(job: TrainJob, records: Path, run: Path, *, steps: int | None = None, 
             for _ep, b, batch in loader:
                 step += 1
                 for g in optimizer.param_groups:
-                    g["lr"] = g.get("lr_scale", 1.0) * lr_at(step, lr=tc.lr, min_lr=tc.min_lr,
-                                                             warmup=tc.warmup_steps, total=tc.steps)
+                    g["lr"] = lr_at(step, lr=tc.lr, min_lr=tc.min_lr, warmup=tc.warmup_steps, total=tc.steps)
                 batch = _to(batch, device)
                 batch["lang"], batch["lang_valid"] = lang(batch["instruction"])
                 gen = torch.Generator(device=device)

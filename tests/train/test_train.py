@@ -181,23 +181,3 @@ def test_shipped_configs_load(name):
     cfg = job.model_cfg()
     assert cfg.proprio == "gripper"
     assert job.train.phase == ("finetune" if name.startswith("finetune") else "pretrain")
-
-
-def test_head_lr_scale_groups_and_resumes_exactly(train_records, tiny_job, tmp_path):
-    from dynarend_data.model.config import model_config
-    from dynarend_data.model.dynarend import DynaRend
-    from dynarend_data.train.loop import _optimizer
-
-    model = DynaRend(model_config("tiny"))
-    job = tiny_job(steps=4, checkpoint_every=2, eval_samples=1, head_lr_scale=4.0)
-    opt = _optimizer(model, "pretrain", job.train)
-    assert [g.get("lr_scale", 1.0) for g in opt.param_groups] == [1.0, 1.0, 4.0, 4.0]
-    head = {id(p) for n, p in model.named_parameters() if n.startswith("render_head.")}
-    assert {id(p) for g in opt.param_groups[2:] for p in g["params"]} == head
-    assert len(_optimizer(model, "pretrain", tiny_job().train).param_groups) == 2  # unchanged without it
-    train(job, train_records, tmp_path / "a", log=lambda _m: None)
-    train(job, train_records, tmp_path / "b", stop_after=2, log=lambda _m: None)
-    train(job, train_records, tmp_path / "b", resume=True, log=lambda _m: None)
-    assert _losses(tmp_path / "a") == _losses(tmp_path / "b")
-    lrs = [json.loads(line).get("lr") for line in (tmp_path / "a/metrics.jsonl").read_text().splitlines()]
-    assert lrs[0] == pytest.approx(job.train.lr / job.train.warmup_steps)  # group 0 keeps the base rate
