@@ -5,7 +5,7 @@ format_version: 1
 preset: tiny
 model: {}                      # ModelConfig fields over the preset (docs/trainer.md); tiny masks 0.25
 train:
-  phase: pretrain              # then: --phase finetune --init runs/tiny
+  phase: pretrain              # then: configs/finetune_tiny.yaml --init runs/tiny
   steps: 600
   batch_size: 4
   lr: 0.002
