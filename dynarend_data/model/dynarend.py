@@ -150,7 +150,7 @@ def parameter_counts(model: DynaRend) -> dict[str, int]:
     """Parameters per part and in all.
 
     Keys: ``point_encoder``, ``mask_token``, ``plane_embed``, ``recon``, ``pred``, ``render_head``, ``action``,
-    ``total``.
+    ``proprio`` (with ``model.proprio``), ``total``.
     """
     parts: dict[str, nn.Module] = {"point_encoder": model.point_encoder, "mask_token": model.masker,
                                    "recon": model.recon, "pred": model.pred, "render_head": model.render_head,

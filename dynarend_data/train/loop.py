@@ -275,6 +275,10 @@ def _check_init(src: dict[str, Any], cfg: ModelConfig, where: Path) -> None:
         if f in theirs and theirs[f] != mine[f]:
             raise TrainError(f"{where}: incompatible checkpoint: field 'model.{f}' is {theirs[f]!r} there, "
                              f"{mine[f]!r} in this config")
+    # none -> gripper is fine (the projection starts at zero); gripper -> none would drop an input the encoder uses
+    if theirs.get("proprio", "none") != "none" and mine["proprio"] == "none":
+        raise TrainError(f"{where}: incompatible checkpoint: field 'model.proprio' is {theirs['proprio']!r} there, "
+                         f"'none' in this config (its encoder was trained with that input)")
 
 
 def train(job: TrainJob, records: Path, run: Path, *, steps: int | None = None, resume: bool = False,
@@ -332,10 +336,11 @@ def train(job: TrainJob, records: Path, run: Path, *, steps: int | None = None, 
         missing = [f for f in FIELDS if f not in first]
         if missing:
             raise TrainError(f"{records}: samples lack {missing} (records built with input = 'points' needed)")
-        # a run saved before ``model.proprio`` existed has no proprioceptive input: resume it as it was
+        # a resumed run keeps the proprioceptive input its checkpoints were trained with (runs saved before
+        # ``model.proprio`` existed have none)
         legacy: dict[str, Any] = {}
-        if resume and "proprio" not in read_state(find_checkpoint(run)).get("model_config", {"proprio": None}):
-            legacy = {"proprio": "none"}
+        if resume:
+            legacy = {"proprio": read_state(find_checkpoint(run)).get("model_config", {}).get("proprio", "none")}
         if legacy.get("proprio", job.model_cfg().proprio) == "gripper" and "state.gripper_open" not in first:
             raise TrainError(f"{records}: samples lack 'state.gripper_open' (model.proprio = 'gripper' needs the "
                              f"current gripper state; rebuild the records, or set model.proprio: none)")
@@ -344,7 +349,8 @@ def train(job: TrainJob, records: Path, run: Path, *, steps: int | None = None, 
         cfg = model.cfg
         semantic = cfg.semantic_dim > 0
         counts = parameter_counts(model)
-        n_enc = sum(counts[k] for k in ("point_encoder", "recon", "pred", "mask_token", "plane_embed"))
+        enc_parts = ("point_encoder", "recon", "pred", "mask_token", "plane_embed", "proprio")
+        n_enc = sum(counts.get(k, 0) for k in enc_parts)
         say(f"model: preset {job.preset}, {counts['total']:,} parameters (encoder {n_enc:,}, render head "
             f"{counts['render_head']:,}, action decoder {counts['action']:,})")
         start_step, epoch, batch0 = 0, 0, 0

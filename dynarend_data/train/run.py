@@ -74,6 +74,9 @@ def _evaluate(run: Path, records: Path, *, max_samples: int | None, device: str,
 
     model, lang, job, _state, _ck = load_run_model(run, device)
     ds = open_records(Path(records))
+    if model.cfg.proprio == "gripper" and "state.gripper_open" not in next(iter(ds.iter_positions(np.arange(1)))):
+        raise TrainError(f"{records}: samples lack 'state.gripper_open' (the run's model takes the current gripper "
+                         f"state: model.proprio = 'gripper')")
     pos = _positions(run, records, ds, job.train.holdout_every, max_samples)
     if len(pos) == 0:
         raise TrainError(f"{records}: no samples to evaluate")

@@ -48,6 +48,16 @@ def test_a_run_saved_before_the_proprio_field_resumes_and_loads_as_it_was(train_
     st_file.write_text(json.dumps(st))  # what a run written before the field existed holds
     rep = train(legacy, train_records, tmp_path / "r", resume=True, log=lambda _m: None)
     assert rep.steps == 4 and "proprio" not in rep.parameters
+    rep = train(legacy, train_records, tmp_path / "r", steps=6, resume=True, log=lambda _m: None)  # and again
+    assert rep.steps == 6 and "proprio" not in rep.parameters
+    # its encoder never saw the gripper state: a finetune may add the input (it starts at zero) ...
+    ft = tiny_job(phase="finetune", init_from=str(tmp_path / "r"), steps=1, eval_samples=1)
+    train(ft, train_records, tmp_path / "ft", log=lambda _m: None)
+    # ... but a run trained with it cannot start a model without it
+    ft_none = ft.model_copy(update={"model": {**ft.model, "proprio": "none"},
+                                    "train": ft.train.model_copy(update={"init_from": str(tmp_path / "ft")})})
+    with pytest.raises(TrainError, match=r"model\.proprio"):
+        train(ft_none, train_records, tmp_path / "ft2", log=lambda _m: None)
     from dynarend_data.train.run import load_run_model
 
     assert load_run_model(tmp_path / "r")[0].cfg.proprio == "none"
