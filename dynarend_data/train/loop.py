@@ -338,14 +338,14 @@ def train(job: TrainJob, records: Path, run: Path, *, steps: int | None = None, 
             raise TrainError(f"{records}: samples lack {missing} (records built with input = 'points' needed)")
         # a resumed run keeps the proprioceptive input its checkpoints were trained with (runs saved before
         # ``model.proprio`` existed have none)
-        legacy: dict[str, Any] = {}
+        from_ckpt: dict[str, Any] = {}
         if resume:
-            legacy = {"proprio": read_state(find_checkpoint(run)).get("model_config", {}).get("proprio", "none")}
-        if legacy.get("proprio", job.model_cfg().proprio) == "gripper" and "state.gripper_open" not in first:
+            from_ckpt = {"proprio": read_state(find_checkpoint(run)).get("model_config", {}).get("proprio", "none")}
+        if from_ckpt.get("proprio", job.model_cfg().proprio) == "gripper" and "state.gripper_open" not in first:
             raise TrainError(f"{records}: samples lack 'state.gripper_open' (model.proprio = 'gripper' needs the "
                              f"current gripper state; rebuild the records, or set model.proprio: none)")
         torch.manual_seed(tc.seed)
-        model, lang = build_model(job, ds, device, legacy)
+        model, lang = build_model(job, ds, device, from_ckpt)
         cfg = model.cfg
         semantic = cfg.semantic_dim > 0
         counts = parameter_counts(model)
