@@ -153,14 +153,15 @@ def inspect_run(run_dir: Path, out_dir: Path, *, views: int = 4) -> list[Path]:
 def demo_train(records: Path, out: Path, *, steps: int = 20, log: Callable[[str], None] = print) -> dict[str, float]:
     """The demo's short run: ``tiny`` pretraining on ``records`` into ``out``, then the held-out evaluation.
 
-    ``steps`` steps of batch 4 at lr 2e-3 on the CPU, one thread (the demo shares the machine), 16 + 8 + 8 samples
-    per ray (half the ``tiny`` preset's: the demo's ~30 s budget); returns the final metrics (``train_*`` and
+    ``steps`` steps of batch 4 at lr 2e-3 with ``configs/train_tiny.yaml``'s termination loss, on the CPU, one thread
+    (the demo shares the machine), 16 + 8 + 8 samples per ray (half the ``tiny`` preset's: the demo's ~30 s
+    budget); returns the final metrics (``train_*`` and
     ``eval_*``).
     """
     import torch
 
     from dynarend_data.formats.train import TrainJob
-    from dynarend_data.train.config import TrainConfig
+    from dynarend_data.train.config import LossWeights, TrainConfig
     from dynarend_data.train.loop import train
 
     threads = torch.get_num_threads()
@@ -169,7 +170,8 @@ def demo_train(records: Path, out: Path, *, steps: int = 20, log: Callable[[str]
         job = TrainJob(preset="tiny", model={"coarse_samples": 16, "fine_depth_samples": 8, "fine_uniform_samples": 8},
                        train=TrainConfig(phase="pretrain", steps=steps, batch_size=4, lr=2e-3,
                                          warmup_steps=max(1, steps // 10), log_every=max(1, steps // 4),
-                                         eval_samples=1, checkpoint_every=steps, device="cpu"))
+                                         eval_samples=1, checkpoint_every=steps, device="cpu",
+                                         losses=LossWeights(termination=0.01)))  # as configs/train_tiny.yaml
         report = train(job, records, out, overwrite=True, log=log)
     finally:
         torch.set_num_threads(threads)
