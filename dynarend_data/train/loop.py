@@ -340,7 +340,9 @@ def train(job: TrainJob, records: Path, run: Path, *, steps: int | None = None, 
         # ``model.proprio`` existed have none)
         from_ckpt: dict[str, Any] = {}
         if resume:
-            from_ckpt = {"proprio": read_state(find_checkpoint(run)).get("model_config", {}).get("proprio", "none")}
+            ck = find_checkpoint(run)
+            state = read_state(ck)
+            from_ckpt = {"proprio": state.get("model_config", {}).get("proprio", "none")}
         if from_ckpt.get("proprio", job.model_cfg().proprio) == "gripper" and "state.gripper_open" not in first:
             raise TrainError(f"{records}: samples lack 'state.gripper_open' (model.proprio = 'gripper' needs the "
                              f"current gripper state; rebuild the records, or set model.proprio: none)")
@@ -356,8 +358,6 @@ def train(job: TrainJob, records: Path, run: Path, *, steps: int | None = None, 
         start_step, epoch, batch0 = 0, 0, 0
         optimizer = _optimizer(model, tc.phase, tc)
         if resume:
-            ck = find_checkpoint(run)
-            state = read_state(ck)
             saved = TrainJob.from_dict(state.get("job", {}), source=str(ck / "state.json"))
             if saved.model_copy(update={"train": saved.train.model_copy(update={"steps": tc.steps})}) != job:
                 raise TrainError(f"{ck / 'state.json'}: the run's config differs from this one (only steps may "

@@ -191,3 +191,4 @@ def test_shipped_configs_load(name):
     cfg = job.model_cfg()
     assert cfg.proprio == "gripper"
     assert job.train.phase == ("finetune" if name.startswith("finetune") else "pretrain")
+    assert job.train.losses.termination == (0.01 if name == "train_tiny.yaml" else 0.0)  # the paper's losses
