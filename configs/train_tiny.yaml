@@ -6,7 +6,7 @@ preset: tiny
 model: {}                      # ModelConfig fields over the preset (docs/trainer.md); tiny masks 0.25
 train:
   phase: pretrain              # then: configs/finetune_tiny.yaml --init runs/tiny
-  steps: 600
+  steps: 600                   # held-out PSNR keeps rising with --steps: 25.2 dB at 4000 (BENCHMARKS.md)
   batch_size: 4
   lr: 0.002
   warmup_steps: 20

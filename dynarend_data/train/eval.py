@@ -7,6 +7,19 @@ the PSNR of the best constant colour (each view's mean target colour: the consta
 AbsRel. Actions: translation error (argmax of the summed 3D heatmap; mean and median over the samples), rotation
 (all three Euler bins right, and the geodesic error of the decoded bins) and gripper accuracy, with rotation and
 gripper decoded at the predicted position.
+
+Diagnostics (what bounds the PSNR; rendering only), on the same pixels:
+
+* ``psnr_voxel_oracle``: each pixel coloured with the mean colour of the sample's input points in the ``grid^3``
+  voxel its measured surface point falls in: what a colour at the model's grid resolution scores with exact
+  geometry (the input cloud and grid set it, not the model).
+* ``psnr_voxel_oracle_weights``: those voxel colours composited with the model's own fine-pass weights: the figure
+  its geometry leaves even with perfect voxel colours.
+* ``psnr_head_surface``: the render head's colour at the measured surface point, without compositing: its colour.
+* ``surface_weight``: the mean share of each ray's weight within 3 cm (camera z) of the measured depth.
+
+``psnr`` well below ``psnr_voxel_oracle_weights`` means the colour is what is missing; ``psnr_voxel_oracle_weights``
+well below ``psnr_voxel_oracle`` means the geometry (spread or misplaced density) is.
 """
 
 from __future__ import annotations
@@ -24,7 +37,10 @@ from dynarend_data.model.dynarend import DynaRend
 from dynarend_data.records.reader import RecordsDataset
 from dynarend_data.train.data import PrepConfig, _valid_pixels, collate, prepare_sample, view_rays
 
-__all__ = ["EvalImage", "EvalResult", "evaluate", "render_view"]
+__all__ = ["EvalImage", "EvalResult", "composite_voxel_colours", "evaluate", "render_view", "voxel_mean_colours"]
+
+#: Distance (metres along camera z) from the measured depth within which ``surface_weight`` counts a ray's weight.
+SURFACE_BAND = 0.03
 
 
 @dataclass
@@ -52,11 +68,18 @@ class EvalResult:
 def render_view(model: DynaRend, planes: Any, K: np.ndarray, T_base_cam: np.ndarray, H: int, W: int, *,
                 chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render a whole ``H x W`` view of one sample's planes: RGB ``(H, W, 3)``, depth ``(H, W)``, acc ``(H, W)``."""
+    rgb, depth, acc, _, _ = _render_pixels(model, planes, K, T_base_cam, H, W, chunk=chunk)
+    return rgb, depth, acc
+
+
+def _render_pixels(model: DynaRend, planes: Any, K: np.ndarray, T_base_cam: np.ndarray, H: int, W: int, *,
+                   chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`render_view` plus the last pass's samples ``t (H*W, S)`` and weights ``(H*W, S)``."""
     v, u = np.mgrid[0:H, 0:W]
     uv = np.stack([u.ravel(), v.ravel()], axis=1)
     o, d = view_rays(K, T_base_cam, uv)
     dev = planes[0].device
-    rgb, depth, acc = [], [], []
+    rgb, depth, acc, ts, ws = [], [], [], [], []
     for a in range(0, len(uv), chunk):
         oc = torch.from_numpy(o[a : a + chunk]).to(dev).unsqueeze(0)
         dc = torch.from_numpy(d[a : a + chunk]).to(dev).unsqueeze(0)
@@ -65,8 +88,62 @@ def render_view(model: DynaRend, planes: Any, K: np.ndarray, T_base_cam: np.ndar
         rgb.append(out.rgb[0].float().cpu())
         depth.append(out.depth[0].float().cpu())
         acc.append(out.acc[0].float().cpu())
+        ts.append(out.t[0].float().cpu())
+        ws.append(out.weights[0].float().cpu())
     return (torch.cat(rgb).reshape(H, W, 3).numpy(), torch.cat(depth).reshape(H, W).numpy(),
-            torch.cat(acc).reshape(H, W).numpy())
+            torch.cat(acc).reshape(H, W).numpy(), torch.cat(ts).numpy(), torch.cat(ws).numpy())
+
+
+def voxel_mean_colours(points: np.ndarray, colors: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                       n: int) -> np.ndarray:
+    """Mean colour ``(n^3, 3)`` of the points ``(N, 3)`` (colours ``(N, 3)`` in [0, 1]) in each voxel of the box.
+
+    Voxel ``(i, j, k)`` is row ``(i n + j) n + k`` (the convention of :mod:`dynarend_data.model.triplane`); points
+    outside the box are left out; an empty voxel gets the mean colour of all points inside (or grey without any).
+    """
+    cell, inside = _voxel_rows(points, lo, hi, n)
+    cols = colors[inside].astype(np.float64)
+    sums = np.zeros((n**3, 3))
+    cnt = np.zeros(n**3)
+    np.add.at(sums, cell[inside], cols)
+    np.add.at(cnt, cell[inside], 1.0)
+    fill = cols.mean(axis=0) if len(cols) else np.full(3, 0.5)
+    return np.where(cnt[:, None] > 0, sums / np.maximum(cnt, 1.0)[:, None], fill)
+
+
+def _voxel_rows(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    rel = (np.asarray(points, np.float64) - lo) / (hi - lo)
+    inside = np.all((rel >= 0) & (rel < 1), axis=-1)
+    idx = np.clip(np.floor(rel * n).astype(np.int64), 0, n - 1)
+    return (idx[..., 0] * n + idx[..., 1]) * n + idx[..., 2], inside
+
+
+def composite_voxel_colours(vox: np.ndarray, origins: np.ndarray, dirs: np.ndarray, t: np.ndarray,
+                            weights: np.ndarray, lo: np.ndarray, hi: np.ndarray, n: int,
+                            background: float) -> np.ndarray:
+    """Composite per-voxel colours ``vox (n^3, 3)`` along rays ``(R, 3)`` with samples ``t`` and ``weights (R, S)``.
+
+    ``sum_i w_i vox[voxel(o + t_i d)] + (1 - sum_i w_i) background`` (samples outside the box add nothing).
+    """
+    pts = origins[:, None, :] + dirs[:, None, :] * t[..., None]
+    cell, inside = _voxel_rows(pts, lo, hi, n)
+    comp = (weights[..., None] * np.where(inside[..., None], vox[cell], 0.0)).sum(axis=1)
+    return comp + (1.0 - weights.sum(axis=1))[:, None] * background
+
+
+@torch.no_grad()
+def _head_colour(model: DynaRend, planes: Any, points: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """The render head's RGB ``(P, 3)`` at base-frame points ``(P, 3)`` seen along ``dirs (P, 3)``."""
+    from dynarend_data.model.render import sample_triplane
+    from dynarend_data.model.triplane import normalize_points
+
+    dev = planes[0].device
+    p = torch.from_numpy(points.astype(np.float32)).to(dev)
+    d = torch.from_numpy(dirs.astype(np.float32)).to(dev)
+    pl = tuple(x.float() for x in planes)
+    feats = sample_triplane((pl[0], pl[1], pl[2]), normalize_points(p, model.lo, model.hi).unsqueeze(0))[0]
+    _, rgb, _ = model.render_head(feats, d / d.norm(dim=-1, keepdim=True).clamp_min(1e-9))
+    return rgb.float().cpu().numpy()
 
 
 @torch.no_grad()
@@ -82,6 +159,7 @@ def evaluate(model: DynaRend, records: RecordsDataset, positions: Sequence[int] 
     se_base: dict[str, float] = {"t": 0.0, "k": 0.0}
     npx: dict[str, int] = {"t": 0, "k": 0}
     rel_sum, rel_n = 0.0, 0
+    diag = {k: 0.0 for k in ("oracle", "oracle_w", "head", "band")}
     trans, rot_ok, rot_err, grip_ok = [], [], [], []
     images: list[EvalImage] = []
     try:
@@ -92,6 +170,7 @@ def evaluate(model: DynaRend, records: RecordsDataset, positions: Sequence[int] 
             batch["lang"], batch["lang_valid"] = language(batch["instruction"])
             now, fut, _ = model.encode(batch, mask_ratio=0.0)
             if render:
+                vox = voxel_mean_colours(s["points"], s["colors"].astype(np.float64) / 255.0, lo, hi, model.cfg.grid)
                 for which, planes in (("t", now), ("k", fut)):
                     R = s[f"{which}.rgb"].shape[1]
                     K = s[f"{which}.intrinsics"][0].astype(np.float64)
@@ -99,13 +178,16 @@ def evaluate(model: DynaRend, records: RecordsDataset, positions: Sequence[int] 
                     tgt_rgb = s[f"{which}.rgb"][0].astype(np.float32) / 255.0
                     tgt_d = s[f"{which}.depth"][0].astype(np.float32)
                     ok = _valid_pixels(tgt_d, s[f"{which}.mask"][0], K, T, lo, hi)
-                    rgb, depth, _ = render_view(model, planes, K, T, R, R)
+                    rgb, depth, _, ts, ws = _render_pixels(model, planes, K, T, R, R)
                     if ok.any():
-                        se[which] += float(((rgb[ok] - tgt_rgb[ok]) ** 2).mean(axis=1).sum())
-                        se_base[which] += float(((tgt_rgb[ok] - tgt_rgb[ok].mean(axis=0)) ** 2).mean(axis=1).sum())
+                        tgt = tgt_rgb[ok]
+                        se[which] += float(((rgb[ok] - tgt) ** 2).mean(axis=1).sum())
+                        se_base[which] += float(((tgt - tgt.mean(axis=0)) ** 2).mean(axis=1).sum())
                         npx[which] += int(ok.sum())
                         rel_sum += float((np.abs(depth[ok] - tgt_d[ok]) / tgt_d[ok]).sum())
                         rel_n += int(ok.sum())
+                        _diagnose(diag, model, planes, vox, K, T, ok, tgt, tgt_d[ok], ts[ok.ravel()],
+                                  ws[ok.ravel()], lo, hi)
                     if len(images) < keep_images:
                         images.append(EvalImage(str(s["__key__"]), which, tgt_rgb, rgb, tgt_d, depth, ok))
             if actions:
@@ -129,9 +211,31 @@ def evaluate(model: DynaRend, records: RecordsDataset, positions: Sequence[int] 
         n_all = npx["t"] + npx["k"]
         m |= {"psnr": _psnr(se["t"] + se["k"], n_all), "psnr_t": _psnr(se["t"], npx["t"]),
               "psnr_k": _psnr(se["k"], npx["k"]), "psnr_constant": _psnr(se_base["t"] + se_base["k"], n_all),
-              "depth_absrel": rel_sum / rel_n if rel_n else float("nan")}
+              "depth_absrel": rel_sum / rel_n if rel_n else float("nan"),
+              "psnr_voxel_oracle": _psnr(diag["oracle"], rel_n),
+              "psnr_voxel_oracle_weights": _psnr(diag["oracle_w"], rel_n),
+              "psnr_head_surface": _psnr(diag["head"], rel_n),
+              "surface_weight": diag["band"] / rel_n if rel_n else float("nan")}
     if actions and trans:
         m |= {"trans_err_m": float(np.mean(trans)), "trans_err_median_m": float(np.median(trans)),
               "rot_acc": float(np.mean(rot_ok)),
               "rot_err_deg": float(np.mean(rot_err)), "gripper_acc": float(np.mean(grip_ok))}
     return EvalResult(m, images)
+
+
+def _diagnose(acc: dict[str, float], model: DynaRend, planes: Any, vox: np.ndarray, K: np.ndarray, T: np.ndarray,
+              ok: np.ndarray, tgt: np.ndarray, tgt_d: np.ndarray, ts: np.ndarray, ws: np.ndarray, lo: np.ndarray,
+              hi: np.ndarray) -> None:
+    """Add one view's squared errors of the diagnostics (module docstring) over its scored pixels ``ok``.
+
+    ``vox``: the sample's :func:`voxel_mean_colours`; ``ts``, ``ws``: the scored pixels' samples and weights.
+    """
+    n = model.cfg.grid
+    v, u = np.nonzero(ok)
+    o, d = view_rays(K, T, np.stack([u, v], axis=1))
+    surf = o + d * tgt_d[:, None]
+    comp = composite_voxel_colours(vox, o, d, ts, ws, lo, hi, n, model.cfg.background)
+    acc["oracle"] += float(((vox[_voxel_rows(surf, lo, hi, n)[0]] - tgt) ** 2).mean(axis=1).sum())
+    acc["oracle_w"] += float(((comp - tgt) ** 2).mean(axis=1).sum())
+    acc["head"] += float(((_head_colour(model, planes, surf, d) - tgt) ** 2).mean(axis=1).sum())
+    acc["band"] += float((ws * (np.abs(ts - tgt_d[:, None]) < SURFACE_BAND)).sum())
