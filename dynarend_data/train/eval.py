@@ -112,10 +112,15 @@ def voxel_mean_colours(points: np.ndarray, colors: np.ndarray, lo: np.ndarray, h
 
 
 def _voxel_rows(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    rel = (np.asarray(points, np.float64) - lo) / (hi - lo)
-    inside = np.all((rel >= 0) & (rel < 1), axis=-1)
-    idx = np.clip(np.floor(rel * n).astype(np.int64), 0, n - 1)
-    return (idx[..., 0] * n + idx[..., 1]) * n + idx[..., 2], inside
+    """Voxel row ``(i n + j) n + k`` of points ``(..., 3)`` and whether each is inside (the model's voxel_indices)."""
+    from dynarend_data.model.triplane import voxel_indices
+
+    def t64(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.asarray(a, np.float64))
+
+    idx, inside = voxel_indices(t64(points), t64(lo), t64(hi), n)
+    rows = (idx[..., 0] * n + idx[..., 1]) * n + idx[..., 2]
+    return rows.numpy(), inside.numpy()
 
 
 def composite_voxel_colours(vox: np.ndarray, origins: np.ndarray, dirs: np.ndarray, t: np.ndarray,
