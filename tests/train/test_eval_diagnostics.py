@@ -47,6 +47,15 @@ def test_composited_voxel_colours_follow_the_weights():
     np.testing.assert_allclose(composite_voxel_colours(vox, o, d, t, w_out, LO, HI, n, 0.2)[0], 0.0)
 
 
+def _batch(s, prep, lang):
+    from dynarend_data.train.data import PrepConfig, collate, prepare_sample
+
+    noaug = PrepConfig(**{**prep.__dict__, "augment": False, "phase": "finetune"})
+    b = collate([prepare_sample(s, noaug, 0)])
+    b["lang"], b["lang_valid"] = lang(b["instruction"])
+    return b
+
+
 def test_eval_diagnostics_on_the_synthetic_records(train_records, tiny_job):
     job = tiny_job()
     ds = open_records(train_records)
@@ -62,7 +71,7 @@ def test_eval_diagnostics_on_the_synthetic_records(train_records, tiny_job):
 
     # The oracle is a function of the records only: recompute it another way (the model's voxel indices, torch).
     lo, hi, n = np.asarray(prep.lo), np.asarray(prep.hi), model.cfg.grid
-    se = se_head = 0.0
+    se = se_head = se_comp = band = 0.0
     npx = 0
     for s in ds.iter_positions(held):
         pts = s["points"].astype(np.float64)
@@ -89,11 +98,23 @@ def test_eval_diagnostics_on_the_synthetic_records(train_records, tiny_job):
             tgt = s[f"{which}.rgb"][0][ok].astype(np.float64) / 255.0
             se += float(((pred - tgt) ** 2).mean(axis=1).sum())
             se_head += float(((colour.numpy() - tgt) ** 2).mean(axis=1).sum())
+            # the model's own weights on these rays, rendered here ray by ray (checks the pixel order in evaluate)
+            planes = model.encode(_batch(s, prep, lang), mask_ratio=0.0)[0 if which == "t" else 1]
+            with torch.no_grad():
+                _, fine = model.render(planes, torch.from_numpy(o)[None], torch.from_numpy(d)[None],
+                                       deterministic=True)
+            ts, ws = fine.t[0].numpy().astype(np.float64), fine.weights[0].numpy().astype(np.float64)
+            vox = np.where(cnt[:, None] > 0, means, cols.mean(0))
+            comp = composite_voxel_colours(vox, o, d, ts, ws, lo, hi, n, model.cfg.background)
+            se_comp += float(((comp - tgt) ** 2).mean(axis=1).sum())
+            band += float((ws * (np.abs(ts - depth[ok][:, None]) < 0.03)).sum())
             npx += len(tgt)
     assert m["psnr_voxel_oracle"] == pytest.approx(10 * math.log10(npx / se), abs=1e-6)
     # the data's truth: voxel colours explain these views far better than one colour (26.8 vs 23.0 dB held out)
     assert m["psnr_voxel_oracle"] > m["psnr_constant"] + 2.0, m
     assert m["psnr_head_surface"] == pytest.approx(10 * math.log10(npx / se_head), abs=1e-4)
+    assert m["psnr_voxel_oracle_weights"] == pytest.approx(10 * math.log10(npx / se_comp), abs=1e-3)
+    assert m["surface_weight"] == pytest.approx(band / npx, abs=1e-4)
     # an untrained density is spread along every ray
     assert 0.0 <= m["surface_weight"] < 0.3, m
     assert m["psnr_voxel_oracle_weights"] < m["psnr_voxel_oracle"] - 1.0, m
