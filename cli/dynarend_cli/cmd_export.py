@@ -26,12 +26,13 @@ def add_export(p: argparse.ArgumentParser) -> None:
                    help="lerobot: the dataset layout (default 3.0)")
     p.add_argument("--fps", type=int, default=None, metavar="N",
                    help="lerobot: the integer frame rate written (default the episodes' rate, rounded)")
-    p.add_argument("--vcodec", default="libsvtav1", choices=("libsvtav1", "h264", "libx264", "hevc", "libx265"),
-                   help="lerobot: video codec (default libsvtav1, LeRobot's)")
-    p.add_argument("--crf", type=int, default=30, metavar="N",
-                   help="lerobot: constant rate factor (default 30, LeRobot's; lower keeps more detail)")
-    p.add_argument("--pix-fmt", default="yuv420p", choices=("yuv420p", "yuv444p"),
-                   help="lerobot: pixel format (default yuv420p; yuv444p with h264 only, as LeRobot allows)")
+    p.add_argument("--vcodec", default="h264", choices=("libsvtav1", "h264", "libx264", "hevc", "libx265"),
+                   help="lerobot: video codec (default h264 with yuv444p, crf 13: >= 40 dB PSNR; LeRobot's own "
+                        "default: --vcodec libsvtav1 --pix-fmt yuv420p --crf 30)")
+    p.add_argument("--crf", type=int, default=13, metavar="N",
+                   help="lerobot: constant rate factor (default 13; LeRobot's 30; lower keeps more detail)")
+    p.add_argument("--pix-fmt", default="yuv444p", choices=("yuv420p", "yuv444p"),
+                   help="lerobot: pixel format (default yuv444p, h264 only, as LeRobot allows; LeRobot's yuv420p)")
     p.add_argument("--overwrite", action="store_true", help="replace existing output")
 
 

@@ -12,8 +12,10 @@ Features (per frame; ``docs/lerobot.md`` has the whole mapping):
 
 * LeRobot's: ``observation.state`` (joints + gripper; end-effector pose + gripper without joints),
   ``action`` (the next keyframe's end-effector pose xyz + quat xyzw + gripper, as the records and the trainer use
-  it: a keyframe targets the following keyframe), ``observation.images.<cam>`` (video, LeRobot's default codec:
-  libsvtav1, yuv420p, g=2, crf=30, written with PyAV as ``encode_video_frames`` does), ``timestamp``,
+  it: a keyframe targets the following keyframe), ``observation.images.<cam>`` (video written with PyAV as
+  LeRobot's ``encode_video_frames`` does; by default h264, yuv444p, g=2, crf=13 (:data:`DEFAULT_VIDEO`), not
+  LeRobot's own default libsvtav1, yuv420p, g=2, crf=30 (:data:`LEROBOT_VIDEO`), which keeps 31 dB PSNR on the
+  synthetic test episode where ours keeps >= 40 dB: ``docs/lerobot.md`` has the measurements), ``timestamp``,
   ``frame_index``, ``episode_index``, ``index``, ``task_index`` (one task per instruction).
 * Beyond LeRobot (described in ``info.json``'s ``features[...]['info']``): ``action.joint_targets`` (the next
   frame's joint positions), ``observation.ee_pose``, ``observation.depth.<cam>`` (uint16 (H, W) in the parquet:
@@ -174,8 +176,18 @@ def _jsonable(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, An
 
 
 # ------------------------------------------------------------------------------------------------ video
-def encode_video(path: Path, frames: np.ndarray, fps: int, *, vcodec: str = "libsvtav1", pix_fmt: str = "yuv420p",
-                 g: int | None = 2, crf: int | None = 30) -> dict[str, Any]:
+#: The export's default video settings: the smallest of those measured (docs/lerobot.md) that keeps RGB PSNR >= 40 dB
+#: frame for frame through LeRobot's own reader (41.0 dB at 1.2 kB per 64x48 frame on the synthetic test episode;
+#: crf 14 keeps 40.3 dB, too close). Every yuv420p setting stops at 32-33 dB there, whatever the crf: chroma
+#: subsampling, not the crf, loses the detail; LeRobot's ``encode_video_frames`` allows yuv444p with h264 only.
+DEFAULT_VIDEO: dict[str, Any] = {"vcodec": "h264", "pix_fmt": "yuv444p", "crf": 13, "g": 2}
+#: LeRobot's own default (lerobot 0.4.4 ``encode_video_frames``): ``--vcodec libsvtav1 --pix-fmt yuv420p --crf 30``.
+LEROBOT_VIDEO: dict[str, Any] = {"vcodec": "libsvtav1", "pix_fmt": "yuv420p", "crf": 30, "g": 2}
+
+
+def encode_video(path: Path, frames: np.ndarray, fps: int, *, vcodec: str = DEFAULT_VIDEO["vcodec"],
+                 pix_fmt: str = DEFAULT_VIDEO["pix_fmt"], g: int | None = DEFAULT_VIDEO["g"],
+                 crf: int | None = DEFAULT_VIDEO["crf"]) -> dict[str, Any]:
     """Encode (T, H, W, 3) uint8 RGB frames as LeRobot's ``encode_video_frames`` does; return its ``info`` dict."""
     try:
         import av
@@ -337,8 +349,10 @@ def _write_parquet(table: Any, path: Path) -> None:
 
 @locked_output("out", "dynarend export")
 def export_lerobot(dataset: Path, out: Path, *, episode: str | None = None, version: str = "3.0",
-                   fps: int | None = None, vcodec: str = "libsvtav1", pix_fmt: str = "yuv420p", crf: int | None = 30,
-                   g: int | None = 2, robot_type: str | None = None, overwrite: bool = False) -> ExportReport:
+                   fps: int | None = None, vcodec: str = DEFAULT_VIDEO["vcodec"],
+                   pix_fmt: str = DEFAULT_VIDEO["pix_fmt"], crf: int | None = DEFAULT_VIDEO["crf"],
+                   g: int | None = DEFAULT_VIDEO["g"], robot_type: str | None = None,
+                   overwrite: bool = False) -> ExportReport:
     """Write the keyframed ``dataset`` (every episode, or ``episode``) as one LeRobot dataset folder ``out``.
 
     Args:
@@ -348,9 +362,11 @@ def export_lerobot(dataset: Path, out: Path, *, episode: str | None = None, vers
         version: ``"3.0"`` (LeRobot's current layout) or ``"2.1"``.
         fps: the frame rate written (LeRobot's is an integer; timestamps are ``frame_index / fps``); default the
             episodes' rate, rounded; the episodes must agree.
-        vcodec: ``libsvtav1`` (LeRobot's default), ``libx264`` / ``h264`` or ``libx265`` / ``hevc``.
-        pix_fmt: ``yuv420p`` (LeRobot's default) or ``yuv444p`` (h264 only, as LeRobot allows).
-        crf: constant rate factor (LeRobot's default 30; lower is closer to the recording).
+        vcodec: ``h264`` (default, :data:`DEFAULT_VIDEO`), ``libsvtav1`` (LeRobot's default, :data:`LEROBOT_VIDEO`),
+            ``libx264`` or ``libx265`` / ``hevc``.
+        pix_fmt: ``yuv444p`` (default; h264 only, as LeRobot allows) or ``yuv420p`` (LeRobot's default).
+        crf: constant rate factor (default 13: >= 40 dB PSNR; LeRobot's default 30; lower is closer to the
+            recording).
         g: group of pictures (LeRobot's default 2).
         robot_type: ``info.json``'s ``robot_type``.
         overwrite: replace an existing ``out`` that dynarend wrote.
@@ -362,6 +378,9 @@ def export_lerobot(dataset: Path, out: Path, *, episode: str | None = None, vers
 
     if version not in LEROBOT_VERSIONS:
         raise ExportError(f"--lerobot-version: expected one of {', '.join(LEROBOT_VERSIONS)}, found {version!r}")
+    if pix_fmt == "yuv444p" and vcodec not in ("h264", "libx264"):
+        raise ExportError(f"--pix-fmt yuv444p: LeRobot allows it with h264 only, found --vcodec {vcodec} (LeRobot's "
+                          f"encode_video_frames would switch to yuv420p): pass --pix-fmt yuv420p")
     out = Path(out)
     if out.exists() and not overwrite:
         raise ExportError(f"{out} exists: pass --overwrite or choose another --out")

@@ -20,8 +20,8 @@ pq = pytest.importorskip("pyarrow.parquet")
 
 ROOT = Path(__file__).resolve().parents[2]
 LEROBOT_PY = ROOT / ".venv-lerobot" / "bin" / "python"
-#: LeRobot allows h264 with yuv444p; crf 0 is the closest it gets to lossless (RGB -> YUV rounding remains)
-HIGH = ["--vcodec", "h264", "--pix-fmt", "yuv444p", "--crf", "0"]
+#: LeRobot's own default video settings (lerobot 0.4.4 encode_video_frames), which the export's default is not
+LEROBOT_DEFAULT = ["--vcodec", "libsvtav1", "--pix-fmt", "yuv420p", "--crf", "30"]
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +44,9 @@ def rgbd(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def exported(rgbd: Path) -> Path:
+    """The episode exported with the default settings (h264, yuv444p, crf 13)."""
     out = rgbd.parent / "lr3"
-    assert main(["export", str(rgbd), "--to", "lerobot", "--out", str(out), *HIGH]) == 0
+    assert main(["export", str(rgbd), "--to", "lerobot", "--out", str(out)]) == 0
     return out
 
 
@@ -90,7 +91,7 @@ def test_v3_state_action_depth_calibration_exact(rgbd: Path, exported: Path) -> 
         assert np.array_equal(poses, np.stack([reader.T_base_cam(cam, i) for i in range(T)]))
         rgb = _decode(exported / f"videos/observation.images.{cam}/chunk-000/file-000.mp4")
         assert rgb.shape == (T, 48, 64, 3)
-        assert psnr(rgb, reader.rgb(cam, slice(None))) >= 40.0  # measured 53 dB (front)
+        assert psnr(rgb, reader.rgb(cam, slice(None))) >= 40.0  # measured 41.8 dB (front), 41.0 dB (wrist)
     assert info["features"]["observation.T_base_cam.wrist"]["info"]["moving"] is True
     assert info["features"]["observation.T_base_cam.front"]["info"]["moving"] is False
     tasks = pq.read_table(exported / "meta/tasks.parquet").to_pandas()
@@ -99,16 +100,29 @@ def test_v3_state_action_depth_calibration_exact(rgbd: Path, exported: Path) -> 
     assert eps["length"] == [T] and eps["dataset_from_index"] == [0] and eps["dataset_to_index"] == [T]
 
 
-def test_default_codec_is_lerobots(rgbd: Path, tmp_path: Path) -> None:
-    """LeRobot's default (libsvtav1, yuv420p, crf 30): 31 dB on these 64x48 frames (chroma subsampling)."""
+def test_default_codec_keeps_40_db_and_lerobots_is_one_option_away(rgbd: Path, exported: Path,
+                                                                    tmp_path: Path) -> None:
+    """Default h264 yuv444p crf 13 (>= 40 dB); LeRobot's default (libsvtav1, yuv420p, crf 30): 31 dB on these 64x48
+    frames, chroma subsampling, in fewer bytes (measured 817 vs 1367 bytes per front frame)."""
+    vinfo = json.loads((exported / "meta/info.json").read_text())["features"]["observation.images.front"]["info"]
+    assert (vinfo["video.codec"], vinfo["video.pix_fmt"]) == ("h264", "yuv444p")
     out = tmp_path / "lr"
-    assert main(["export", str(rgbd), "--to", "lerobot", "--out", str(out)]) == 0
+    assert main(["export", str(rgbd), "--to", "lerobot", "--out", str(out), *LEROBOT_DEFAULT]) == 0
     info = json.loads((out / "meta/info.json").read_text())
     vinfo = info["features"]["observation.images.front"]["info"]
     assert (vinfo["video.codec"], vinfo["video.pix_fmt"]) == ("av1", "yuv420p")
+    assert info["dynarend"]["video"] == {"vcodec": "libsvtav1", "pix_fmt": "yuv420p", "crf": 30, "g": 2}
     reader = EpisodeReader(list_episodes(rgbd)[0])
-    rgb = _decode(out / "videos/observation.images.front/chunk-000/file-000.mp4")
-    assert psnr(rgb, reader.rgb("front", slice(None))) > 28
+    video = "videos/observation.images.front/chunk-000/file-000.mp4"
+    assert 28 < psnr(_decode(out / video), reader.rgb("front", slice(None))) < 35  # measured 31.4 dB
+    assert (out / video).stat().st_size < (exported / video).stat().st_size
+
+
+def test_yuv444p_with_another_codec_than_h264_refused(rgbd: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                                      ) -> None:
+    assert main(["export", str(rgbd), "--to", "lerobot", "--out", str(tmp_path / "x"), "--vcodec", "libsvtav1"]) != 0
+    assert "--pix-fmt yuv444p: LeRobot allows it with h264 only, found --vcodec libsvtav1" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
 
 
 def test_stats_equal_recomputation(rgbd: Path, exported: Path) -> None:
@@ -136,7 +150,7 @@ def test_stats_equal_recomputation(rgbd: Path, exported: Path) -> None:
 
 def test_v21_layout(rgbd: Path, tmp_path: Path) -> None:
     out = tmp_path / "lr21"
-    assert main(["export", str(rgbd), "--to", "lerobot", "--out", str(out), "--lerobot-version", "2.1", *HIGH]) == 0
+    assert main(["export", str(rgbd), "--to", "lerobot", "--out", str(out), "--lerobot-version", "2.1"]) == 0
     info = json.loads((out / "meta/info.json").read_text())
     assert info["codebase_version"] == "v2.1" and info["total_videos"] == 2
     assert (out / "data/chunk-000/episode_000000.parquet").is_file()
@@ -155,7 +169,8 @@ def test_existing_output_refused(rgbd: Path, exported: Path) -> None:
 
 @pytest.mark.skipif(not LEROBOT_PY.exists(), reason=f"{LEROBOT_PY} missing: `make lerobot-venv` builds it")
 def test_lerobotdataset_reads_export_frame_for_frame(rgbd: Path, exported: Path, tmp_path: Path) -> None:
-    """LeRobot's own LeRobotDataset (lerobot-dataset 0.4.4, its venv) loads the export; compared frame for frame."""
+    """LeRobot's own LeRobotDataset (lerobot-dataset 0.4.4, its venv) loads the default export; frame for frame,
+    RGB >= 40 dB PSNR through LeRobot's own decoder (measured 41.8 dB front, 41.0 dB wrist)."""
     reader = EpisodeReader(list_episodes(rgbd)[0])
     np.savez(tmp_path / "ref.npz", state=np.array(pq.read_table(exported / "data/chunk-000/file-000.parquet")
                                                   .column("observation.state").to_pylist(), dtype=np.float32),
