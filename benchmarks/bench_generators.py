@@ -51,9 +51,9 @@ def load_views(ds: Path, ep: Any) -> list[dict[str, Any]]:
     """Every trajectory: warped views, reference image, ground-truth RGB / depth / in-workspace mask per view."""
     from dynarend_data.augment.generators.base import WarpedTrajectory
     from dynarend_data.augment.stage import AugmentConfig, _reference_image, _render_intrinsics
+    from dynarend_data.dataset.episodes import EpisodeReader
     from dynarend_data.formats import AugmentTrajectory
     from dynarend_data.geometry.cameras import CameraIntrinsics
-    from dynarend_data.ingest.store import EpisodeReader
 
     ws = AugmentConfig().workspace
     reader = EpisodeReader(next((ds / "episodes").iterdir()))

@@ -75,8 +75,8 @@ def as_demo(state: dict[str, np.ndarray]) -> list[Obs]:
 
 
 def kuka_state() -> dict[str, np.ndarray]:
+    from dynarend_data.dataset.episodes import EpisodeReader
     from dynarend_data.ingest.run import IngestConfig, run_ingest
-    from dynarend_data.ingest.store import EpisodeReader
 
     with tempfile.TemporaryDirectory() as tmp:
         report = run_ingest(IngestConfig(), [KUKA], Path(tmp) / "ds")

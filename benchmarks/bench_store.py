@@ -38,7 +38,7 @@ def render(cache: Path) -> dict[str, Any]:
     if cache.is_file():
         with np.load(cache) as z:
             return dict(z)
-    from dynarend_data.ingest.store import depth_to_units
+    from dynarend_data.dataset.depth import to_units as depth_to_units
     from dynarend_data.synthetic.config import SynthConfig
     from dynarend_data.synthetic.episode import generate_episode
 
@@ -66,7 +66,7 @@ def tree(path: Path, under: tuple[str, ...] = ("",)) -> tuple[int, int]:
 
 
 def write_ours(data: dict[str, Any], out: Path) -> Path:
-    from dynarend_data.ingest.store import write_episode
+    from dynarend_data.ingest.store_writer import write_episode
     from dynarend_data.ingest.types import CameraInfo, SourceEpisode, SyncedFrame
     from dynarend_data.synthetic.config import SynthConfig
     from dynarend_data.synthetic.episode import generate_episode
@@ -127,7 +127,7 @@ def main() -> None:
     import zarr
     from zarr.codecs import BloscCodec, Crc32cCodec
 
-    from dynarend_data.ingest.store import EpisodeReader
+    from dynarend_data.dataset.episodes import EpisodeReader
 
     t0 = time.perf_counter()
     data = render(args.cache)

@@ -24,6 +24,13 @@ class GeometryError(DynarendError):
     """A geometric quantity is invalid (not a rotation, a singular intrinsics matrix, a bad shape)."""
 
 
+class DatasetError(DynarendError):
+    """A dataset folder (``dataset.json``, its episodes) is missing or not what the dataset layer expects.
+
+    Raised by :mod:`dynarend_data.dataset`; each stage wraps it once into its own error at its boundary.
+    """
+
+
 class CalibrationError(DynarendError):
     """Camera calibration is missing, inconsistent or of an unsupported model."""
 

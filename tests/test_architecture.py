@@ -17,10 +17,7 @@ INGEST_ALLOWED = {
     "__init__.py": "exports the writer API (EpisodeWriter, CameraSpec, RobotSpec)",
     "demo.py": "runs ingest on the synthetic recording",
     "pipeline/job.py": "plans ingest: IngestConfig, TopicMap, the recordings it finds",
-    "pipeline/plan.py": "the recording's sha256 as ingest computes it",
     "pipeline/task.py": "the pipeline's ingest task runs run_ingest",
-    "geometry/workspace.py": "reads episodes for the auto workspace: left to the geometry owner (issue 18)",
-    "dataset/episodes.py": "SyncedFrame, the in-memory frame type (lazy, and under TYPE_CHECKING)",
 }
 
 
@@ -76,7 +73,7 @@ def test_only_allow_listed_modules_import_ingest() -> None:
                          for n in _imports(tree, module_level=False))}
     assert sorted(importers - set(INGEST_ALLOWED)) == []  # read the dataset through dynarend_data.dataset instead
     assert sorted(set(INGEST_ALLOWED) - importers) == []  # an allow-list entry no longer needed: remove it
-    assert len(importers) == 7
+    assert len(importers) == 4
 
 
 def test_no_import_cycle_between_packages_at_module_level() -> None:

@@ -16,9 +16,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "dynarend_data"
 STAGES = ("augment", "ingest", "keyframes", "records", "train", "validate", "export", "pipeline", "inspection")
 #: Imports still to invert, each with who moves it; the test fails when one is gone (so the list only shrinks).
 #: - the records sample layout (``sample_schema``) lives in records/; its schema belongs in formats/.
-#: - geometry's ``auto`` workspace reads episodes through ingest until the dataset/ layer (issue 18) replaces it.
-KNOWN = {("dynarend_data/formats/schemas.py", "dynarend_data.records.layout"),
-         ("dynarend_data/geometry/workspace.py", "dynarend_data.ingest.store")}
+KNOWN = {("dynarend_data/formats/schemas.py", "dynarend_data.records.layout")}
 STAGE_ERRORS = {"IngestError", "KeyframeError", "AugmentError", "RecordsError", "ValidationError", "TrainError",
                 "PipelineError", "ExportError"}
 

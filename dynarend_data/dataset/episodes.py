@@ -1,6 +1,6 @@
 """Read the episode store: ``DATASET/episodes/<id>/`` with ``episode.json`` and ``episode.zarr/``.
 
-:class:`EpisodeReader` reads one episode that :func:`dynarend_data.ingest.store.write_episode` wrote (the store's
+:class:`EpisodeReader` reads one episode that :func:`dynarend_data.ingest.store_writer.write_episode` wrote (the store's
 layout is described there); :func:`list_episodes` finds the finished episodes of a dataset and
 :func:`select_episodes` checks a dataset folder and picks its episodes. Every stage reads episodes through this
 module; only ingest writes them.
@@ -20,12 +20,12 @@ import numpy as np
 
 from dynarend_data.dataset.depth import to_metres
 from dynarend_data.dataset.layout import EPISODES_DIR, GRIPPER_UNKNOWN, STORE_FORMAT, STORE_VERSION
-from dynarend_data.errors import DynarendError, FormatError
+from dynarend_data.errors import DatasetError, FormatError
 from dynarend_data.formats.episode import EpisodeCamera, EpisodeManifest
 
 if TYPE_CHECKING:
+    from dynarend_data.dataset.frames import SyncedFrame
     from dynarend_data.geometry.cameras import CameraIntrinsics
-    from dynarend_data.ingest.types import SyncedFrame
 
 __all__ = ["NO_CHUNK", "EpisodeReader", "list_episodes", "select_episodes"]
 
@@ -45,7 +45,7 @@ def _shard_index(path: Path, n_chunks: int) -> np.ndarray | str:
     """The ``(n_chunks, 2)`` (offset, nbytes) index at the end of shard file ``path``, or what is wrong with it.
 
     The layout is that of Zarr's sharding codec with its default ``index_codecs`` (bytes little-endian, crc32c) and
-    ``index_location`` ``end``, as the episode writer (``dynarend_data.ingest.store._ShardWriter``) writes it.
+    ``index_location`` ``end``, as the episode writer (``dynarend_data.ingest.store_writer._ShardWriter``) writes it.
     """
     import google_crc32c
 
@@ -424,7 +424,7 @@ class EpisodeReader:
 
     def frame(self, i: int) -> SyncedFrame:
         """Return frame ``i`` as a :class:`SyncedFrame` (depth dequantised; NaN-only state rows become None)."""
-        from dynarend_data.ingest.types import SyncedFrame  # the in-memory frame type ingest sources produce
+        from dynarend_data.dataset.frames import SyncedFrame
 
         i = self._check_index(i)
         st = self.state()
@@ -475,31 +475,31 @@ def list_episodes(dataset_dir: Path) -> list[Path]:
     return []
 
 
-def select_episodes(dataset_dir: Path, episode: str | None = None,
-                    error: type[DynarendError] = DynarendError) -> list[Path]:
-    """The episode folders of a dataset, or only ``episode``; ``error`` (naming what there is) when none match.
+def select_episodes(dataset_dir: Path, episode: str | None = None) -> list[Path]:
+    """The episode folders of a dataset, or only ``episode``; a DatasetError (naming what there is) when none match.
 
     ``dataset.json`` is loaded (and so checked) by the manifest's own loader, as every command reads it.
 
     Raises:
-        error: when ``dataset_dir`` has no ``dataset.json`` or one that does not load (naming the file and field),
-            no episodes, or no episode called ``episode``.
+        DatasetError: when ``dataset_dir`` has no ``dataset.json`` or one that does not load (naming the file and
+            field), no episodes, or no episode called ``episode``.
     """
     from dynarend_data.formats import DatasetManifest
 
     dataset_dir = Path(dataset_dir)
     if not (dataset_dir / DatasetManifest.FILENAME).exists():
-        raise error(f"{dataset_dir}: expected a dataset folder with {DatasetManifest.FILENAME}, found none")
+        raise DatasetError(f"{dataset_dir}: expected a dataset folder with {DatasetManifest.FILENAME}, found none")
     try:
         DatasetManifest.load(dataset_dir / DatasetManifest.FILENAME)
     except FormatError as err:
-        raise error(f"{dataset_dir}: not a dataset: {err}") from err
+        raise DatasetError(f"{dataset_dir}: not a dataset: {err}") from err
     eps = list_episodes(dataset_dir)
     if episode is not None:
         chosen = [e for e in eps if e.name == episode]
         if not chosen:
-            raise error(f"{dataset_dir}: no episode {episode!r} (episodes: {', '.join(e.name for e in eps) or 'none'})")
+            names = ", ".join(e.name for e in eps) or "none"
+            raise DatasetError(f"{dataset_dir}: no episode {episode!r} (episodes: {names})")
         return chosen
     if not eps:
-        raise error(f"{dataset_dir}: no episodes (run dynarend ingest first)")
+        raise DatasetError(f"{dataset_dir}: no episodes (run dynarend ingest first)")
     return eps

@@ -29,8 +29,12 @@ class ExportReport:
 def episode_dirs(dataset: Path, episode: str | None) -> list[Path]:
     """The episode folders of ``dataset`` (only ``episode`` when given); an ExportError when there are none."""
     from dynarend_data.dataset.episodes import select_episodes
+    from dynarend_data.errors import DatasetError
 
-    return select_episodes(dataset, episode, ExportError)
+    try:
+        return select_episodes(dataset, episode)
+    except DatasetError as err:
+        raise ExportError(str(err)) from err
 
 
 def checked_readers(dataset: Path, episode: str | None, *, keyframes: bool = True) -> list[tuple[Any, list[int]]]:

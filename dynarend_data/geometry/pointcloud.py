@@ -337,7 +337,7 @@ ViewLike = View | tuple[Any, Any, CameraIntrinsics, Any]
 
 
 class FrameSource(Protocol):
-    """What :func:`fuse_episode_frame` reads (``dynarend_data.ingest.store.EpisodeReader`` provides it)."""
+    """What :func:`fuse_episode_frame` reads (``dynarend_data.dataset.episodes.EpisodeReader`` provides it)."""
 
     @property
     def cameras(self) -> Sequence[str]:

@@ -299,7 +299,7 @@ def resolve_workspace(setting: Any, dataset: Any) -> WorkspaceFit:
         return WorkspaceFit(parsed, "bounds", "bounds")
     if parsed == "peract":
         return WorkspaceFit(PERACT_WORKSPACE, "peract", "peract")
-    from dynarend_data.ingest.store import EpisodeReader, list_episodes
+    from dynarend_data.dataset.episodes import EpisodeReader, list_episodes
 
     episodes = sorted(list_episodes(Path(dataset)), key=lambda p: p.name)
     if not episodes:

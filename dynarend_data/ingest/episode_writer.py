@@ -26,7 +26,7 @@ y down, z forward) into the robot base frame; ``ee_pose`` is ``[x, y, z, qx, qy,
 they are added (errors name the frame index, the camera and the field) and spooled, uncompressed, into a hidden
 folder beside the dataset (``.<dataset>.<id>.XXXX.spool``): the store's arrays are sized up front and the frame
 count is only known at the end, so memory stays bounded by one frame while the disk briefly holds the episode
-twice. :meth:`~EpisodeWriter.close` streams the spool through :func:`~dynarend_data.ingest.store.write_episode`
+twice. :meth:`~EpisodeWriter.close` streams the spool through :func:`~dynarend_data.ingest.store_writer.write_episode`
 (which builds the episode in a temporary folder and renames it into place), then adds the episode to
 ``dataset.json`` (created when missing) with an atomic write under a lock file, and removes the spool. On any
 error, or :meth:`~EpisodeWriter.abort`, the spool is removed and the dataset is left as it was.
@@ -488,7 +488,7 @@ class EpisodeWriter:
         source_kind: str = "custom",
         keyframe_markers_ns: Sequence[int] = (),
     ) -> None:
-        from dynarend_data.ingest.store import _check_id
+        from dynarend_data.ingest.store_writer import _check_id
 
         self.dataset = Path(dataset)
         _check_id(episode_id)
@@ -779,8 +779,8 @@ class EpisodeWriter:
         shutil.rmtree(self._spool, ignore_errors=True)
 
     def _write(self) -> Path:
-        from dynarend_data.ingest.run import sha256_of
-        from dynarend_data.ingest.store import write_episode
+        from dynarend_data.dataset.hashes import sha256_of
+        from dynarend_data.ingest.store_writer import write_episode
         from dynarend_data.ingest.types import CameraInfo, DepthRegistration, SourceEpisode
 
         registered = DepthRegistration(  # what episode.json records as the depth_to_color of a camera with depth

@@ -2,7 +2,7 @@
 
 ``run_ingest(cfg, sources, out)`` finds the recordings among ``sources`` (files, bag folders, RLBench episode
 folders, or folders holding any of those), reads each into a :class:`~dynarend_data.ingest.types.SourceEpisode`
-and writes it with :func:`~dynarend_data.ingest.store.write_episode`. The whole dataset is built under a
+and writes it with :func:`~dynarend_data.ingest.store_writer.write_episode`. The whole dataset is built under a
 temporary name beside ``out`` and renamed at the end, so a failed run leaves nothing half-written.
 """
 
@@ -20,6 +20,7 @@ from typing import Literal
 from pydantic import Field
 
 from dynarend_data import __version__
+from dynarend_data.dataset.hashes import sha256_of
 from dynarend_data.errors import DynarendError, IngestError
 from dynarend_data.formats import DatasetEpisode, DatasetManifest, StageRecord, config_hash
 from dynarend_data.formats.base import Frozen
@@ -123,19 +124,6 @@ def _natural(name: str) -> list[object]:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
 
 
-def sha256_of(path: Path) -> str:
-    """sha256 of a file, or of a folder's files (relative names and contents, in sorted order)."""
-    h = hashlib.sha256()
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    for f in files:
-        if path.is_dir():
-            h.update(str(f.relative_to(path)).encode() + b"\0")
-        with open(f, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-    return h.hexdigest()
-
-
 def episode_id_of(rec: Recording) -> str:
     """A dataset-safe id from the recording's name (RLBench: ``<task>_var<N>_ep<M>``)."""
     if rec.kind == "rlbench":
@@ -163,7 +151,7 @@ def run_ingest(
     ``episode_id`` names the episode when ``sources`` hold exactly one recording (the batch runner assigns ids
     across many single-recording datasets); by default ids come from the recordings' names.
     """
-    from dynarend_data.ingest.store import write_episode
+    from dynarend_data.ingest.store_writer import write_episode
 
     out = Path(out)
     recordings = find_recordings(sources)

@@ -1,10 +1,10 @@
-"""Write and read the episode store: ``DATASET/episodes/<id>/`` with ``episode.zarr/`` and ``episode.json``.
+"""Write the episode store: ``DATASET/episodes/<id>/`` with ``episode.zarr/`` and ``episode.json``.
 
 :func:`write_episode` streams a :class:`~dynarend_data.ingest.types.SourceEpisode` into a Zarr v3 store, one frame
 per image chunk inside a few shard files, and writes the manifest last, all inside a temporary sibling folder renamed
 into place at the end, so a reader never sees a half-written episode. The reader lives in the dataset layer
 (:mod:`dynarend_data.dataset.episodes`: :class:`EpisodeReader`, :func:`list_episodes`, :func:`select_episodes`);
-this module re-exports those names for existing users.
+nothing here reads.
 
 On-disk layout of ``episode.zarr`` (group attributes ``format = "dynarend.episode_store"``, ``format_version = 2``,
 ``depth_scale``, ``frame_count``, ``depth_overflow_px``):
@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from dynarend_data.dataset.depth import UNITS_MAX, to_units
-from dynarend_data.dataset.episodes import NO_CHUNK, EpisodeReader, list_episodes, select_episodes
+from dynarend_data.dataset.episodes import NO_CHUNK
 from dynarend_data.dataset.layout import GRIPPER_UNKNOWN, STORE_FORMAT, STORE_NAME, STORE_VERSION
 from dynarend_data.errors import IngestError
 from dynarend_data.formats.common import CameraCalibration
@@ -62,16 +62,7 @@ from dynarend_data.ingest.types import CameraInfo, SourceEpisode, SyncedFrame
 from dynarend_data.io import atomic_output
 from dynarend_data.progress import track
 
-__all__ = [
-    "GRIPPER_UNKNOWN",
-    "STORE_FORMAT",
-    "STORE_NAME",
-    "STORE_VERSION",
-    "EpisodeReader",
-    "list_episodes",
-    "select_episodes",
-    "write_episode",
-]
+__all__ = ["SHARD_FRAMES", "write_episode"]
 
 log = logging.getLogger(__name__)
 
@@ -113,19 +104,6 @@ def _check_id(episode_id: str) -> None:
         raise IngestError(
             f"episode_id: expected a plain folder name (no '/', '\\', not starting with '.'), found {episode_id!r}"
         )
-
-
-def depth_to_units(depth_m: np.ndarray, depth_scale: float) -> tuple[np.ndarray, int]:
-    """Quantise metric depth to uint16 units of ``depth_scale`` metres (:func:`dynarend_data.dataset.depth.to_units`).
-
-    Args:
-        depth_m: (H, W) depth in metres (any real dtype), 0 = no measurement.
-        depth_scale: metres per unit.
-
-    Returns:
-        The (H, W) uint16 image and the number of pixels that overflowed.
-    """
-    return to_units(depth_m, depth_scale)
 
 
 @dataclass
@@ -336,7 +314,7 @@ def _fill_frame(
                 )
             if not (np.issubdtype(depth.dtype, np.floating) or np.issubdtype(depth.dtype, np.integer)):
                 raise _frame_error(i, f"camera {name!r}: expected depth in metres (a real dtype), found {depth.dtype}")
-            units, n_over = depth_to_units(depth, depth_scale)
+            units, n_over = to_units(depth, depth_scale)
             batch.arrays[f"depth/{name}"][j] = units
             overflow[name] += n_over
         if cam.moving:

@@ -16,6 +16,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dynarend_data.dataset.frames import SyncedFrame as SyncedFrame  # re-exported: ingest sources produce it
+
 if TYPE_CHECKING:
     from dynarend_data.geometry.cameras import CameraIntrinsics
 
@@ -64,31 +66,6 @@ class CameraInfo:
     def moving(self) -> bool:
         """True for a camera whose pose changes per frame (e.g. a wrist camera)."""
         return self.T_base_cam is None
-
-
-@dataclass(frozen=True)
-class SyncedFrame:
-    """Everything of one episode frame, resampled onto one time.
-
-    Attributes:
-        t_ns: the frame's time (the reference stream's stamp, or the fixed-rate grid time).
-        rgb: camera name -> (H, W, 3) uint8 RGB.
-        depth_m: camera name -> (H, W) float32 metres, 0 = no measurement (cameras with depth only).
-        T_base_cam: camera name -> (4, 4) pose, for moving cameras only.
-        joint_pos: (J,) float64 radians, or None for recordings without joint states.
-        joint_vel: (J,) float64 rad/s, or None.
-        ee_pose: (7,) float64 xyz + quat xyzw in the base frame, or None.
-        gripper_open: True / False, or None when unknown.
-    """
-
-    t_ns: int
-    rgb: dict[str, np.ndarray] = field(default_factory=dict)
-    depth_m: dict[str, np.ndarray] = field(default_factory=dict)
-    T_base_cam: dict[str, np.ndarray] = field(default_factory=dict)
-    joint_pos: np.ndarray | None = None
-    joint_vel: np.ndarray | None = None
-    ee_pose: np.ndarray | None = None
-    gripper_open: bool | None = None
 
 
 @dataclass(frozen=True)

@@ -149,7 +149,7 @@ class HashCache:
 
     def sha256(self, p: Path) -> str:
         """The recording's sha256 (as ingest computes it), from the cache when its files did not change."""
-        from dynarend_data.ingest.run import sha256_of
+        from dynarend_data.dataset.hashes import sha256_of
 
         sig = self.signature(p)
         hit = self.data.get(str(p))

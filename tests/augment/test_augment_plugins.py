@@ -15,9 +15,9 @@ import pytest
 
 from dynarend_data.augment.generators.base import read_image
 from dynarend_data.augment.stage import AugmentConfig, run_augment
+from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.formats import AugmentTrajectory
 from dynarend_data.geometry.cameras import CameraIntrinsics
-from dynarend_data.ingest.store import EpisodeReader
 
 DYNAREND = Path(sys.executable).with_name("dynarend")
 R = 64  # rendered views are 64x64: fast, still measurable

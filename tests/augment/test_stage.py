@@ -7,12 +7,12 @@ import pytest
 from dynarend_cli.main import main
 
 from dynarend_data.augment.stage import AugmentConfig, run_augment, trajectory_dir
+from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.errors import AugmentError
 from dynarend_data.formats import AugmentTrajectory, DatasetManifest
 from dynarend_data.geometry.cameras import CameraIntrinsics
 from dynarend_data.geometry.pointcloud import Workspace
 from dynarend_data.ingest.run import IngestConfig, run_ingest
-from dynarend_data.ingest.store import EpisodeReader
 from dynarend_data.keyframes.heuristics import KeyframeConfig
 from dynarend_data.keyframes.stage import run_keyframes
 from dynarend_data.synthetic.config import SynthConfig

@@ -16,10 +16,10 @@ import pytest
 from fixtures.robot_variants import derive_dataset
 
 from dynarend_data.augment.stage import AugmentConfig, resolve_up, run_augment, trajectory_dir
+from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.errors import AugmentError
 from dynarend_data.formats import AugmentTrajectory
 from dynarend_data.geometry.pointcloud import Workspace
-from dynarend_data.ingest.store import EpisodeReader
 from dynarend_data.keyframes.heuristics import KeyframeConfig
 from dynarend_data.keyframes.stage import run_keyframes
 

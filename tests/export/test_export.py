@@ -10,9 +10,9 @@ import pytest
 from dynarend_cli.main import main
 
 from dynarend_data.colmap_io import intrinsics_to_colmap, read_model
+from dynarend_data.dataset.episodes import EpisodeReader, list_episodes
 from dynarend_data.formats import KeyframesManifest
 from dynarend_data.geometry.pointcloud import PointCloud
-from dynarend_data.ingest.store import EpisodeReader, list_episodes
 from dynarend_data.io import OWNER_MARKER
 
 

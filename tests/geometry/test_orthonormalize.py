@@ -113,8 +113,9 @@ def test_fusion_refuses_a_pose_that_is_no_rotation():
 
 
 def test_episode_store_reorthonormalises_poses_and_records_the_deviation(tmp_path):
+    from dynarend_data.dataset.episodes import EpisodeReader
     from dynarend_data.geometry.pointcloud import fuse_episode_frame
-    from dynarend_data.ingest.store import EpisodeReader, write_episode
+    from dynarend_data.ingest.store_writer import write_episode
     from dynarend_data.ingest.types import CameraInfo, SourceEpisode, SyncedFrame
 
     K = CameraIntrinsics(width=64, height=48, fx=50.0, fy=50.0, cx=31.5, cy=23.5)
@@ -145,7 +146,7 @@ def test_episode_store_reorthonormalises_poses_and_records_the_deviation(tmp_pat
 
 def test_episode_store_refuses_a_pose_that_is_no_rotation(tmp_path):
     from dynarend_data.errors import IngestError
-    from dynarend_data.ingest.store import write_episode
+    from dynarend_data.ingest.store_writer import write_episode
     from dynarend_data.ingest.types import CameraInfo, SourceEpisode, SyncedFrame
 
     K = CameraIntrinsics(width=64, height=48, fx=50.0, fy=50.0, cx=31.5, cy=23.5)

@@ -522,7 +522,8 @@ def test_cuda_unavailable_is_a_clear_error() -> None:
 
 
 def test_fuse_episode_frame_reads_a_stored_episode(tmp_path: Path) -> None:
-    from dynarend_data.ingest.store import EpisodeReader, write_episode
+    from dynarend_data.dataset.episodes import EpisodeReader
+    from dynarend_data.ingest.store_writer import write_episode
     from dynarend_data.ingest.types import CameraInfo, SourceEpisode, StreamReport, SyncedFrame
     from dynarend_data.synthetic.robot import JOINT_NAMES
 

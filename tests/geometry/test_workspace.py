@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from fixtures.workspace_scenes import first_keyframe, ingested, moved, translation, true_object_points
 
+from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.errors import ConfigError, GeometryError
 from dynarend_data.formats.common import ResolvedWorkspace
 from dynarend_data.geometry.pointcloud import Workspace
@@ -25,7 +26,6 @@ from dynarend_data.geometry.workspace import (
     parse_workspace,
     resolve_workspace,
 )
-from dynarend_data.ingest.store import EpisodeReader
 from dynarend_data.synthetic.scene import TABLE_TOP_Z
 
 MOVES = {"x+2m": translation(x=2.0), "tabletop_at_z0": translation(z=-TABLE_TOP_Z)}

@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 from dynarend_cli.main import main
 
+from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.geometry.se3 import invert
 from dynarend_data.ingest.run import IngestConfig, run_ingest
-from dynarend_data.ingest.store import EpisodeReader
 from dynarend_data.synthetic.config import SynthConfig
 from dynarend_data.synthetic.episode import generate_episode
 from dynarend_data.synthetic.writers.ros import _transform, build_messages, write_ros1

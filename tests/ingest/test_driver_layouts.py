@@ -16,11 +16,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.errors import IngestError
 from dynarend_data.geometry.cameras import CameraIntrinsics
 from dynarend_data.ingest.register import register_depth
 from dynarend_data.ingest.run import IngestConfig, run_ingest
-from dynarend_data.ingest.store import EpisodeReader
 from dynarend_data.ingest.topics import CameraTopics, TopicMap
 from dynarend_data.synthetic.config import SynthConfig
 from dynarend_data.synthetic.episode import SyntheticEpisode, generate_episode

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from dynarend_data import CameraSpec, EpisodeWriter, RobotSpec
+from dynarend_data.dataset.episodes import EpisodeReader, list_episodes
 from dynarend_data.errors import IngestError
 from dynarend_data.formats import DatasetManifest
 from dynarend_data.geometry.se3 import look_at, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 from dynarend_data.ingest.episode_writer import resample, resample_pose7, rotvec_to_quat_xyzw
-from dynarend_data.ingest.store import EpisodeReader, list_episodes
 
 W, H = 32, 24
 K = [[30.0, 0.0, 16.0], [0.0, 30.0, 12.0], [0.0, 0.0, 1.0]]
@@ -252,7 +252,7 @@ def synthetic_frames():  # type: ignore[no-untyped-def]
 def test_writer_output_runs_every_stage(synthetic_frames, tmp_path: Path, variant: str,  # type: ignore[no-untyped-def]
                                         keep: list[int]) -> None:
     from dynarend_data.augment.stage import AugmentConfig, run_augment
-    from dynarend_data.ingest.store import GRIPPER_UNKNOWN
+    from dynarend_data.dataset.layout import GRIPPER_UNKNOWN
     from dynarend_data.keyframes.heuristics import KeyframeConfig
     from dynarend_data.keyframes.stage import run_keyframes
     from dynarend_data.records.config import RecordsConfig

@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 import yaml
 
+from dynarend_data.dataset.episodes import EpisodeReader
+from dynarend_data.dataset.layout import GRIPPER_UNKNOWN
 from dynarend_data.errors import IngestError
 from dynarend_data.geometry.se3 import (
     matrix_to_axis_angle,
@@ -23,7 +25,6 @@ from dynarend_data.geometry.se3 import (
     quat_xyzw_to_matrix,
     rotation_distance,
 )
-from dynarend_data.ingest.store import GRIPPER_UNKNOWN, EpisodeReader
 from dynarend_data.synthetic.config import SynthConfig
 from dynarend_data.synthetic.episode import generate_episode
 from dynarend_data.synthetic.types import CameraFrame

@@ -9,9 +9,9 @@ import sys
 import numpy as np
 import pytest
 
+from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.geometry.se3 import matrix_to_quat_xyzw, transform_points
 from dynarend_data.ingest.run import IngestConfig, run_ingest
-from dynarend_data.ingest.store import EpisodeReader
 from dynarend_data.ingest.topics import CameraTopics, TopicMap
 from dynarend_data.synthetic.config import RealismConfig, SynthConfig
 from dynarend_data.synthetic.episode import generate_episode

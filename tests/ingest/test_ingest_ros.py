@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
+from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.ingest.run import IngestConfig, run_ingest
-from dynarend_data.ingest.store import EpisodeReader
 from dynarend_data.ingest.topics import TopicMap
 from dynarend_data.synthetic.config import RealismConfig, SynthConfig
 from dynarend_data.synthetic.episode import generate_episode

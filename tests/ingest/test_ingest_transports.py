@@ -8,10 +8,10 @@ import struct
 import cv2
 import numpy as np
 
+from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.geometry.cameras import CameraIntrinsics
 from dynarend_data.geometry.se3 import look_at
 from dynarend_data.ingest.run import IngestConfig, run_ingest
-from dynarend_data.ingest.store import EpisodeReader
 from dynarend_data.synthetic.config import SynthConfig
 from dynarend_data.synthetic.episode import generate_episode
 from dynarend_data.synthetic.writers.ros import RosMessage, _transform, build_messages, write_ros1, write_ros2

@@ -43,8 +43,8 @@ def _subset(fields: dict[str, Any], idx: list[int]) -> dict[str, Any]:
 
 def _ingest(episode: Any, tmp: Path, split: Split) -> dict[str, np.ndarray]:
     """Write the episode as a ROS1 bag with each /joint_states message replaced by ``split(i, fields)``, ingest it."""
+    from dynarend_data.dataset.episodes import EpisodeReader
     from dynarend_data.ingest.run import IngestConfig, run_ingest
-    from dynarend_data.ingest.store import EpisodeReader
     from dynarend_data.synthetic.writers.ros import build_messages, write_ros1
 
     def messages() -> Iterator[Any]:

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from dynarend_cli.main import main
 
+from dynarend_data.dataset.episodes import EpisodeReader, list_episodes
 from dynarend_data.errors import IngestError
 from dynarend_data.ingest.run import IngestConfig, run_ingest
-from dynarend_data.ingest.store import EpisodeReader, list_episodes
 
 pytest.importorskip("av")
 pa = pytest.importorskip("pyarrow")

@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.errors import IngestError
 from dynarend_data.geometry.se3 import invert
 from dynarend_data.ingest.register import register_depth
 from dynarend_data.ingest.run import IngestConfig, run_ingest
-from dynarend_data.ingest.store import EpisodeReader
 from dynarend_data.synthetic.config import SynthConfig
 from dynarend_data.synthetic.episode import generate_episode
 from dynarend_data.synthetic.writers.librealsense import (

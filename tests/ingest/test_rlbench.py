@@ -669,8 +669,8 @@ def test_malformed_descriptions_warn(copy: Path, monkeypatch: pytest.MonkeyPatch
 
 
 def test_instruction_wins_over_the_file(copy: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from dynarend_data.dataset.episodes import EpisodeReader
     from dynarend_data.ingest.run import IngestConfig, run_ingest
-    from dynarend_data.ingest.store import EpisodeReader
 
     _write_descriptions(copy, writer.Observation(misc={}), monkeypatch)
     src = open_rlbench_episode(copy, instruction="put the block in the bowl")

@@ -15,17 +15,11 @@ import jsonschema
 import numpy as np
 import pytest
 
+from dynarend_data.dataset.episodes import EpisodeReader, list_episodes
+from dynarend_data.dataset.layout import GRIPPER_UNKNOWN, STORE_FORMAT
 from dynarend_data.errors import FormatError, IngestError
 from dynarend_data.formats.episode import EpisodeManifest
-from dynarend_data.ingest.store import (
-    GRIPPER_UNKNOWN,
-    STORE_FORMAT,
-    EpisodeReader,
-    _Batch,
-    _Writer,
-    list_episodes,
-    write_episode,
-)
+from dynarend_data.ingest.store_writer import _Batch, _Writer, write_episode
 from dynarend_data.ingest.types import CameraInfo, SourceEpisode, StreamReport, SyncedFrame
 from dynarend_data.io import OWNER_MARKER
 from dynarend_data.synthetic.config import SynthConfig

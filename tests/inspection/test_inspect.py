@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from dynarend_cli.main import main
 
+from dynarend_data.dataset.episodes import EpisodeReader, list_episodes
 from dynarend_data.formats import KeyframesManifest
-from dynarend_data.ingest.store import EpisodeReader, list_episodes
 from dynarend_data.inspection.dataset import inspect_dataset
 
 

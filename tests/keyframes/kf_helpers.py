@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.ingest.run import IngestConfig, run_ingest
-from dynarend_data.ingest.store import EpisodeReader
 from dynarend_data.synthetic.config import RealismConfig, SynthConfig
 from dynarend_data.synthetic.episode import generate_episode
 from dynarend_data.synthetic.run import synthesize
@@ -47,6 +47,6 @@ def precision_recall(found: list[int], truth: list[int], tol: int = 1) -> tuple[
 
 def episode_readers(ds: Path) -> list[EpisodeReader]:
     """Readers of the dataset's episodes in dataset order."""
-    from dynarend_data.ingest.store import list_episodes
+    from dynarend_data.dataset.episodes import list_episodes
 
     return [EpisodeReader(p) for p in list_episodes(ds)]

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.ingest.run import IngestConfig, run_ingest
-from dynarend_data.ingest.store import EpisodeReader
 from dynarend_data.keyframes.heuristics import KeyframeConfig, detect_keyframes
 from dynarend_data.keyframes.plot import plot_timeline
 

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 import torch
 
+from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.formats.augment import AugmentTrajectory
 from dynarend_data.formats.keyframes import KeyframesManifest
 from dynarend_data.formats.records import RecordsIndex
 from dynarend_data.geometry.cameras import CameraIntrinsics
-from dynarend_data.ingest.store import EpisodeReader
 from dynarend_data.records.config import RecordsConfig, resolve_records_workspace
 from dynarend_data.records.layout import check_sample, describe_sample, member_prefix, sample_schema
 from dynarend_data.records.reader import RecordsDataset

@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 from fixtures.robot_variants import box_in_camera, derive_dataset
 
+from dynarend_data.dataset.episodes import EpisodeReader
+from dynarend_data.dataset.layout import GRIPPER_UNKNOWN
 from dynarend_data.formats.keyframes import KeyframesManifest
-from dynarend_data.ingest.store import GRIPPER_UNKNOWN, EpisodeReader
 from dynarend_data.keyframes.heuristics import KeyframeConfig
 from dynarend_data.keyframes.stage import run_keyframes
 from dynarend_data.records.config import RecordsConfig

@@ -134,8 +134,8 @@ def test_zarr_alone_reads_a_missing_chunk_as_a_black_frame_the_reader_refuses_it
 ) -> None:
     import zarr
 
+    from dynarend_data.dataset.episodes import EpisodeReader
     from dynarend_data.errors import FormatError
-    from dynarend_data.ingest.store import EpisodeReader
 
     k = dataset[1]
     for how, damage in (("absent", rf"frame {k}: its chunk in shard {SHARD_KEY} is missing"),

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dynarend_data.dataset.episodes import EpisodeReader, list_episodes
 from dynarend_data.ingest.run import IngestConfig, run_ingest
-from dynarend_data.ingest.store import EpisodeReader, list_episodes
 from dynarend_data.keyframes.heuristics import KeyframeConfig, detect_keyframes
 from dynarend_data.synthetic.config import SynthConfig
 from dynarend_data.synthetic.episode import generate_episode

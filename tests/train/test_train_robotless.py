@@ -15,8 +15,8 @@ import pytest
 import torch
 from fixtures.robot_variants import box_in_camera, derive_dataset
 
+from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.errors import TrainError
-from dynarend_data.ingest.store import EpisodeReader
 from dynarend_data.keyframes.heuristics import KeyframeConfig
 from dynarend_data.keyframes.stage import run_keyframes
 from dynarend_data.records.config import RecordsConfig

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.formats.keyframes import KeyframesManifest
 from dynarend_data.ingest.run import IngestConfig, run_ingest
-from dynarend_data.ingest.store import EpisodeReader
 from dynarend_data.synthetic.config import SynthConfig
 from dynarend_data.synthetic.episode import generate_episode
 from dynarend_data.synthetic.run import synthesize

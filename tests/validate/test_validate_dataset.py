@@ -70,7 +70,7 @@ def test_extrinsic_off_by_5cm_names_the_camera(dataset, camera, direction, frame
 
 def test_cross_camera_figures_sound_vs_perturbed(sound_dataset, dataset):
     """The measured figures the report quotes: sound pairs ~0.05 %, a 5 cm optical-axis shift ~4-5 %."""
-    from dynarend_data.ingest.store import EpisodeReader
+    from dynarend_data.dataset.episodes import EpisodeReader
 
     sound = cross_camera_consistency(EpisodeReader(episode_dir(sound_dataset)))
     assert not sound.flagged and not sound.ambiguous
