@@ -20,6 +20,13 @@ Diagnostics (what bounds the PSNR; rendering only), on the same pixels:
 
 ``psnr`` well below ``psnr_voxel_oracle_weights`` means the colour is what is missing; ``psnr_voxel_oracle_weights``
 well below ``psnr_voxel_oracle`` means the geometry (spread or misplaced density) is.
+
+Action baselines (:func:`action_baselines`, reported beside the model's action metrics when ``evaluate`` is given
+the training samples): ``nn_*``, the action of the training sample nearest by state (end-effector pose at t and
+gripper state) as the prediction; ``mode_rot_err_deg`` / ``mode_gripper_acc``, the most common training bin of each
+Euler axis and the most common gripper target for every sample; ``mean_trans_err_m``, the mean training target
+position. Rotations of baselines go through the same bins as the model's (bin centres), so they compare like with
+like.
 """
 
 from __future__ import annotations
@@ -37,7 +44,13 @@ from dynarend_data.model.dynarend import DynaRend
 from dynarend_data.records.reader import RecordsDataset
 from dynarend_data.train.data import PrepConfig, _valid_pixels, collate, prepare_sample, view_rays
 
-__all__ = ["EvalImage", "EvalResult", "composite_voxel_colours", "evaluate", "render_view", "voxel_mean_colours"]
+__all__ = ["EvalImage", "EvalResult", "action_baselines", "composite_voxel_colours", "evaluate", "render_view",
+           "voxel_mean_colours"]
+
+#: Metres of end-effector position that one radian of end-effector rotation counts as in the nearest-state baseline.
+NN_ROTATION_M_PER_RAD = 0.1
+#: Metres that a different gripper state at t counts as in the nearest-state baseline (it outweighs any pose).
+NN_GRIPPER_M = 10.0
 
 #: Distance (metres along camera z) from the measured depth within which ``surface_weight`` counts a ray's weight.
 SURFACE_BAND = 0.03
@@ -154,8 +167,13 @@ def _head_colour(model: DynaRend, planes: Any, points: np.ndarray, dirs: np.ndar
 @torch.no_grad()
 def evaluate(model: DynaRend, records: RecordsDataset, positions: Sequence[int] | np.ndarray, prep: PrepConfig,
              language: Callable[[list[str]], tuple[torch.Tensor, torch.Tensor]], device: torch.device, *,
-             render: bool = True, actions: bool = True, keep_images: int = 0) -> EvalResult:
-    """Evaluate ``model`` on the samples at records indices ``positions`` (see the module docstring)."""
+             render: bool = True, actions: bool = True, keep_images: int = 0,
+             baseline_positions: Sequence[int] | np.ndarray | None = None) -> EvalResult:
+    """Evaluate ``model`` on the samples at records indices ``positions`` (see the module docstring).
+
+    ``baseline_positions``: the training samples of the run (records indices); with them and ``actions``, the
+    :func:`action_baselines` on the same samples are added to the metrics.
+    """
     was_training = model.training
     model.eval()
     lo, hi = np.asarray(prep.lo), np.asarray(prep.hi)
@@ -228,7 +246,69 @@ def evaluate(model: DynaRend, records: RecordsDataset, positions: Sequence[int] 
               "rot_err_deg": float(np.mean(rot_err))}
         if grip_ok:
             m["gripper_acc"] = float(np.mean(grip_ok))
+        if baseline_positions is not None and len(baseline_positions):
+            m |= action_baselines(records, baseline_positions, positions, prep.rotation_bin_deg)
     return EvalResult(m, images)
+
+
+def _action_labels(records: RecordsDataset, positions: Sequence[int] | np.ndarray) -> dict[str, np.ndarray]:
+    """The action and state arrays of the samples at ``positions`` that have an action (un-augmented)."""
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("pos", "quat", "grip", "ee", "grip_t")}
+    for s in records.iter_positions(np.asarray(positions, dtype=np.int64)):
+        if "action.position" not in s:  # camera-only samples have no action
+            continue
+        rows["pos"].append(np.asarray(s["action.position"], np.float64).reshape(3))
+        rows["quat"].append(np.asarray(s["action.quaternion"], np.float64).reshape(4))
+        rows["grip"].append(np.asarray(s["action.gripper_open"], np.float64).reshape(-1)[:1])
+        ee = s.get("state.ee_pose")
+        rows["ee"].append(np.asarray(ee, np.float64).reshape(7) if ee is not None else np.full(7, np.nan))
+        gt = s.get("state.gripper_open")
+        rows["grip_t"].append(np.asarray(gt, np.float64).reshape(-1)[:1] if gt is not None else np.full(1, -1.0))
+    return {k: np.asarray(v).reshape(len(v), -1) for k, v in rows.items()}
+
+
+def action_baselines(records: RecordsDataset, train_positions: Sequence[int] | np.ndarray,
+                     eval_positions: Sequence[int] | np.ndarray, bin_deg: float) -> dict[str, float]:
+    """Action metrics of predictions that use no model, on the samples at ``eval_positions`` (module docstring).
+
+    * ``nn_trans_err_m``, ``nn_rot_err_deg``, ``nn_gripper_acc``: the action of the training sample nearest by
+      state, ``|p - p'| + NN_ROTATION_M_PER_RAD * angle(R, R') + NN_GRIPPER_M * [gripper at t differs]`` over the
+      end effector at t (``state.ee_pose``, ``state.gripper_open``); left out when the samples have no end-effector
+      state.
+    * ``mode_rot_err_deg``: the most common training bin of each Euler axis; ``mode_gripper_acc``: the most common
+      training gripper target; ``mean_trans_err_m``: the mean training target position.
+
+    Gripper accuracy counts only samples whose gripper target is known (not -1), as the model's.
+    """
+    from dynarend_data.geometry.se3 import quat_xyzw_to_matrix, rotation_distance
+    from dynarend_data.model.action import quat_to_bins
+
+    tr, ev = _action_labels(records, train_positions), _action_labels(records, eval_positions)
+    if not len(tr["pos"]) or not len(ev["pos"]):
+        return {}
+    known = ev["grip"][:, 0] >= 0.0
+    ev_open = ev["grip"][:, 0] > 0.5
+    tr_bins = quat_to_bins(tr["quat"], bin_deg)
+    out: dict[str, float] = {"mean_trans_err_m": float(np.linalg.norm(ev["pos"] - tr["pos"].mean(axis=0),
+                                                                      axis=1).mean())}
+    mode = np.array([np.bincount(tr_bins[:, a]).argmax() for a in range(3)])
+    out["mode_rot_err_deg"] = float(rotation_error_deg(np.broadcast_to(mode, (len(ev["quat"]), 3)), ev["quat"],
+                                                       bin_deg).mean())
+    tr_known = tr["grip"][:, 0] >= 0.0
+    if known.any() and tr_known.any():
+        mode_open = bool(np.mean(tr["grip"][tr_known, 0] > 0.5) >= 0.5)
+        out["mode_gripper_acc"] = float(np.mean(ev_open[known] == mode_open))
+    if np.isfinite(tr["ee"]).all() and np.isfinite(ev["ee"]).all():
+        R_tr, R_ev = quat_xyzw_to_matrix(tr["ee"][:, 3:]), quat_xyzw_to_matrix(ev["ee"][:, 3:])
+        d = (np.linalg.norm(ev["ee"][:, None, :3] - tr["ee"][None, :, :3], axis=-1)
+             + NN_ROTATION_M_PER_RAD * rotation_distance(R_ev[:, None], R_tr[None, :])
+             + NN_GRIPPER_M * (np.sign(ev["grip_t"][:, None, 0] - 0.5) != np.sign(tr["grip_t"][None, :, 0] - 0.5)))
+        nn = d.argmin(axis=1)
+        out["nn_trans_err_m"] = float(np.linalg.norm(ev["pos"] - tr["pos"][nn], axis=1).mean())
+        out["nn_rot_err_deg"] = float(rotation_error_deg(tr_bins[nn], ev["quat"], bin_deg).mean())
+        if known.any():
+            out["nn_gripper_acc"] = float(np.mean((tr["grip"][nn, 0] > 0.5)[known] == ev_open[known]))
+    return out
 
 
 def _diagnose(acc: dict[str, float], model: DynaRend, planes: Any, vox: np.ndarray, K: np.ndarray, T: np.ndarray,

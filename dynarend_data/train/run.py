@@ -54,6 +54,16 @@ def _positions(run: Path, records: Path, ds: Any, holdout_every: int, max_sample
     return pos[:max_samples] if max_samples else pos
 
 
+def _training_positions(run: Path, records: Path, ds: Any, holdout_every: int) -> np.ndarray | None:
+    """The run's training samples when ``records`` are its own records with samples held out, else ``None``."""
+    from dynarend_data.train.loop import read_run_info, split_samples
+
+    if read_run_info(Path(run)).get("records") != str(Path(records).resolve()):
+        return None
+    train_pos, held_pos, _ = split_samples(ds.index, holdout_every)
+    return train_pos if len(held_pos) else None
+
+
 def evaluate_run(run: Path, records: Path, *, max_samples: int | None = None, device: str = "cpu",
                  keep_images: int = 0) -> dict[str, float]:
     """Rendering and action metrics of ``run``'s newest checkpoint on ``records``.
@@ -92,8 +102,9 @@ def _evaluate(run: Path, records: Path, *, max_samples: int | None, device: str,
     pos = _positions(run, records, ds, job.train.holdout_every, max_samples)
     if len(pos) == 0:
         raise TrainError(f"{records}: no samples to evaluate")
+    base = _training_positions(run, records, ds, job.train.holdout_every)  # for the action baselines
     res = evaluate(model, cast(Any, _Tracked(ds, "evaluating")), pos, _prep(job, model.cfg, False), lang,
-                   torch.device(device), keep_images=keep_images)
+                   torch.device(device), keep_images=keep_images, baseline_positions=base)
     return res.metrics, res.images
 
 
