@@ -102,10 +102,11 @@ def make_dataset(tmp: Path, seconds: float) -> Path:
 
 
 def main() -> None:
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
     from dynarend_data.records.layout import member_prefix
     from dynarend_data.records.reader import RecordsDataset
-    from dynarend_data.records.writer import ShardWriter, build_records, encode_sample
+    from dynarend_data.records.shards import ShardWriter, encode_sample
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--seconds", type=float, default=4.0, help="episode length (15 Hz)")
@@ -144,10 +145,9 @@ def main() -> None:
             out = tmp / f"w{r}"
             out.mkdir()
             t1 = time.perf_counter()
-            w = ShardWriter(out, cfg.shard_size)
-            for i, e in enumerate(stream):
-                w.add(e, i)
-            w.close()
+            with ShardWriter(out, cfg.shard_size) as w:
+                for i, e in enumerate(stream):
+                    w.add(e, i)
             t_ours.append(time.perf_counter() - t1)
             total = sum(e.bytes for e in w.entries)
             mib = -(-total // 2**20)

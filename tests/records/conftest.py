@@ -116,8 +116,8 @@ def base_config() -> dict:
 @pytest.fixture(scope="session")
 def built_records(records_dataset: Path, tmp_path_factory: pytest.TempPathFactory):
     """Records built once from :func:`records_dataset` with :data:`BASE_CONFIG`: ``(cfg, out, report)``."""
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
 
     cfg = RecordsConfig(**BASE_CONFIG)
     out = tmp_path_factory.mktemp("records") / "rec"

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from dynarend_data.errors import RecordsError
+from dynarend_data.records.build import build_records
 from dynarend_data.records.codecs import decode_image, encode_views, webdataset_handler
 from dynarend_data.records.config import RecordsConfig
 from dynarend_data.records.layout import LAYOUT_VERSION, decode_member
 from dynarend_data.records.reader import RecordsDataset
-from dynarend_data.records.writer import build_records
 
 VIEWS = ("t.rgb", "k.rgb", "t.depth", "k.depth", "t.mask", "k.mask")
 

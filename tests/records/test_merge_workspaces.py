@@ -15,9 +15,10 @@ from fixtures.workspace_scenes import ingested, moved, translation
 
 from dynarend_data.errors import RecordsError
 from dynarend_data.formats.records import RecordsIndex
+from dynarend_data.records.build import build_records
 from dynarend_data.records.config import RecordsConfig
+from dynarend_data.records.merge import merge_records
 from dynarend_data.records.reader import RecordsDataset
-from dynarend_data.records.writer import build_records, merge_records
 
 CFG = dict(resolution=24, max_points=600, generated_views=0, frames="keyframes", shard_size=400_000)
 

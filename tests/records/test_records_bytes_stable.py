@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 
 from dynarend_data.formats.records import RecordsIndex
+from dynarend_data.records.build import build_records
 from dynarend_data.records.config import RecordsConfig
-from dynarend_data.records.writer import build_records
 
 #: config name -> (extra config, sha256 of shard-000000.tar, shard-000001.tar, ...)
 PINNED: dict[str, tuple[dict, list[str]]] = {

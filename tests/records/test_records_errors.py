@@ -9,8 +9,8 @@ import pytest
 from pydantic import ValidationError
 
 from dynarend_data.errors import RecordsError
+from dynarend_data.records.build import build_records
 from dynarend_data.records.config import RecordsConfig, parse_frames, parse_size
-from dynarend_data.records.writer import build_records
 
 
 def test_a_dataset_without_keyframes_names_the_episode_and_the_fix(records_dataset, tmp_path):
@@ -87,7 +87,8 @@ def test_importing_records_does_not_import_torch():
     import subprocess
     import sys
 
-    code = ("import sys, dynarend_data.records, dynarend_data.records.writer, dynarend_data.records.layout, "
+    code = ("import sys, dynarend_data.records, dynarend_data.records.writer, dynarend_data.records.build, "
+            "dynarend_data.records.merge, dynarend_data.records.layout, "
             "dynarend_cli.cmd_records; print(sorted(m for m in ('torch', 'cv2', 'zarr', 'webdataset') "
             "if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout

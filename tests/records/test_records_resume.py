@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 
 from dynarend_data.formats.records import RecordsIndex
-from dynarend_data.records import writer as writer_mod
+from dynarend_data.records import build as build_mod
+from dynarend_data.records.build import PROGRESS_FILENAME, build_records
 from dynarend_data.records.config import RecordsConfig
-from dynarend_data.records.writer import PROGRESS_FILENAME, build_records
 
 # many small shards, so that kills land between and inside shard writes
 KILL_CONFIG = dict(resolution=40, max_points=2000, generated_views=3, shard_size=150_000)
@@ -27,7 +27,7 @@ CHILD = textwrap.dedent(
     import sys
     from pathlib import Path
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
+    from dynarend_data.records.build import build_records
     cfg = RecordsConfig.model_validate_json(sys.argv[1])
     print("ready", flush=True)
     build_records(cfg, Path(sys.argv[2]), Path(sys.argv[3]))
@@ -98,7 +98,7 @@ def test_a_failed_build_resumes_from_its_complete_shards(records_dataset, refere
     ref, _ = reference
     cfg = RecordsConfig(**KILL_CONFIG)
     out = tmp_path / "rec"
-    real = writer_mod._write_progress
+    real = build_mod._write_progress
     calls = []
 
     def failing(*args, **kw):
@@ -107,7 +107,7 @@ def test_a_failed_build_resumes_from_its_complete_shards(records_dataset, refere
         if len(calls) == 4:  # the empty progress, then 3 shards
             raise OSError("disk on fire")
 
-    monkeypatch.setattr(writer_mod, "_write_progress", failing)
+    monkeypatch.setattr(build_mod, "_write_progress", failing)
     with pytest.raises(Exception, match="disk on fire"):
         build_records(cfg, records_dataset, out)
     # a folder this build created is removed when it fails: nothing half-written is left
@@ -116,7 +116,7 @@ def test_a_failed_build_resumes_from_its_complete_shards(records_dataset, refere
     out.mkdir()  # a folder that was there before (an interrupted build's): its complete shards are kept to resume
     with pytest.raises(Exception, match="disk on fire"):
         build_records(cfg, records_dataset, out)
-    monkeypatch.setattr(writer_mod, "_write_progress", real)
+    monkeypatch.setattr(build_mod, "_write_progress", real)
     assert not (out / "index.json").exists() and len(list(out.glob("shard-*.tar"))) == 3
     report = build_records(cfg, records_dataset, out)
     assert report.resumed_shards == 3
@@ -127,7 +127,7 @@ def test_a_tampered_or_foreign_progress_is_not_trusted(records_dataset, referenc
     ref, _ = reference
     cfg = RecordsConfig(**KILL_CONFIG)
     out = tmp_path / "rec"
-    real = writer_mod._write_progress
+    real = build_mod._write_progress
     calls = []
 
     def failing(*args, **kw):
@@ -136,10 +136,10 @@ def test_a_tampered_or_foreign_progress_is_not_trusted(records_dataset, referenc
         if len(calls) == 5:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(writer_mod, "_write_progress", failing)
+    monkeypatch.setattr(build_mod, "_write_progress", failing)
     with pytest.raises(KeyboardInterrupt):
         build_records(cfg, records_dataset, out)
-    monkeypatch.setattr(writer_mod, "_write_progress", real)
+    monkeypatch.setattr(build_mod, "_write_progress", real)
     raw = bytearray((out / "shard-000002.tar").read_bytes())
     raw[100] ^= 1
     (out / "shard-000002.tar").write_bytes(bytes(raw))
@@ -150,11 +150,11 @@ def test_a_tampered_or_foreign_progress_is_not_trusted(records_dataset, referenc
     # progress of another config: everything is rebuilt
     other = RecordsConfig(**{**KILL_CONFIG, "seed": 1})
     (out / "index.json").unlink()
-    monkeypatch.setattr(writer_mod, "_write_progress", failing)
+    monkeypatch.setattr(build_mod, "_write_progress", failing)
     calls.clear()
     with pytest.raises(KeyboardInterrupt):
         build_records(other, records_dataset, out)
-    monkeypatch.setattr(writer_mod, "_write_progress", real)
+    monkeypatch.setattr(build_mod, "_write_progress", real)
     report = build_records(cfg, records_dataset, out)
     assert report.resumed_shards == 0
     _same(out, ref)

@@ -18,10 +18,11 @@ from dynarend_data.formats.augment import AugmentTrajectory
 from dynarend_data.formats.keyframes import KeyframesManifest
 from dynarend_data.formats.records import RecordsIndex
 from dynarend_data.geometry.cameras import CameraIntrinsics
+from dynarend_data.records.build import build_records
 from dynarend_data.records.config import RecordsConfig, resolve_records_workspace
 from dynarend_data.records.layout import check_sample, describe_sample, member_prefix, sample_schema
 from dynarend_data.records.reader import RecordsDataset
-from dynarend_data.records.writer import _seed, build_records, fuse_points, plan_samples
+from dynarend_data.records.samples import _seed, plan_samples
 
 
 def _episode(dataset: Path) -> EpisodeReader:
@@ -31,6 +32,17 @@ def _episode(dataset: Path) -> EpisodeReader:
 def _strict_next(kf: KeyframesManifest, t: int) -> int:
     later = [k for k in kf.keyframes if k > t]
     return later[0] if later else t
+
+
+def _fuse_reference(reader: EpisodeReader, t: int, cfg: RecordsConfig, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The input cloud of frame ``t`` from the reader's own depth in metres, fused as the records doc says."""
+    from dynarend_data.geometry.pointcloud import View, Workspace, fuse_views
+
+    views = [View(reader.depth_m(c, t), reader.rgb(c, t), reader.intrinsics(c), reader.T_base_cam(c, t), c)
+             for c in reader.cameras]
+    cloud = fuse_views(views, workspace=Workspace.from_bounds(*cfg.bounds), voxel_size=cfg.voxel_size or None,
+                       drop_flying=cfg.drop_flying, max_points=cfg.max_points, seed=seed)
+    return cloud.points.astype(np.float32), cloud.colors.astype(np.uint8)
 
 
 def _resized(intr: CameraIntrinsics, R: int, rgb: np.ndarray, depth: np.ndarray):
@@ -107,7 +119,7 @@ def test_points_float16_within_a_millimetre(samples, built_records, records_data
     lo, hi = np.array(cfg.workspace_min), np.array(cfg.workspace_max)
     for s in samples[::4]:
         t = s["meta"]["frame"]
-        P, C = fuse_points(reader, t, cfg, reader.cameras, key_seed=_seed(cfg.seed, reader.id, t, "points"))
+        P, C = _fuse_reference(reader, t, cfg, _seed(cfg.seed, reader.id, t, "points"))
         assert len(P) == cfg.max_points == s["meta"]["num_points"]  # the fused cloud is larger: capped
         assert np.array_equal(s["points"], P.astype(np.float16)) and np.array_equal(s["colors"], C)
         err = np.linalg.norm(s["points"].astype(np.float64) - P, axis=1)

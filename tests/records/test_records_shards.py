@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from dynarend_data.formats.records import RecordsIndex
+from dynarend_data.records.build import build_records
 from dynarend_data.records.config import RecordsConfig
 from dynarend_data.records.reader import RecordsDataset
-from dynarend_data.records.writer import ShardWriter, build_records, encode_sample
+from dynarend_data.records.shards import ShardWriter, encode_sample
 
 
 def test_shards_are_cut_under_the_size(built_records):
@@ -44,11 +45,10 @@ def test_tar_headers_carry_nothing_of_the_machine(built_records):
 def test_shard_writer_sizes_and_hashes(tmp_path):
     rng = np.random.default_rng(0)
     written = []
-    w = ShardWriter(tmp_path, 30_000, on_shard=lambda e, end: written.append((e, end)))
-    for i in range(10):
-        arr = rng.integers(0, 255, (rng.integers(1, 9000),), dtype=np.uint8)
-        w.add(encode_sample(f"s__{i:06d}", {"meta": {"i": i}, "x": arr}), i)
-    w.close()
+    with ShardWriter(tmp_path, 30_000, on_shard=lambda e, end: written.append((e, end))) as w:
+        for i in range(10):
+            arr = rng.integers(0, 255, (rng.integers(1, 9000),), dtype=np.uint8)
+            w.add(encode_sample(f"s__{i:06d}", {"meta": {"i": i}, "x": arr}), i)
     assert [e.name for e, _ in written] == [f"shard-{i:06d}.tar" for i in range(len(written))]
     assert sum(e.samples for e, _ in written) == 10 and written[-1][1] == 10
     for e, _ in written:
@@ -58,6 +58,19 @@ def test_shard_writer_sizes_and_hashes(tmp_path):
         with tarfile.open(tmp_path / e.name) as tf:  # the standard library reads it
             assert len(tf.getmembers()) == 2 * e.samples
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_shard_writer_context_aborts_on_an_exception(tmp_path):
+    """Leaving the block by an exception keeps the finished shards and removes the half-written one."""
+    written = []
+    with pytest.raises(KeyError), ShardWriter(tmp_path, 25_000, on_shard=lambda e, end: written.append(e)) as w:
+        for i in range(5):
+            w.add(encode_sample(f"s__{i:06d}", {"x": np.zeros(5000, np.uint8)}), i)
+        assert len(list(tmp_path.glob(".*.tmp"))) == 1
+        raise KeyError("boom")
+    # 5.6 kB per sample: 3 fit a 25 kB shard (20480 bytes closed); samples 3 and 4 were in the aborted one
+    assert [(e.name, e.samples, e.bytes) for e in written] == [("shard-000000.tar", 3, 20480)]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shard-000000.tar"]
 
 
 def test_object_arrays_are_never_written(tmp_path):

@@ -17,10 +17,11 @@ from dynarend_data.dataset.layout import GRIPPER_UNKNOWN
 from dynarend_data.formats.keyframes import KeyframesManifest
 from dynarend_data.keyframes.heuristics import KeyframeConfig
 from dynarend_data.keyframes.stage import run_keyframes
+from dynarend_data.records.build import build_records
 from dynarend_data.records.config import RecordsConfig
 from dynarend_data.records.layout import check_sample
 from dynarend_data.records.reader import RecordsDataset
-from dynarend_data.records.writer import build_records, plan_samples
+from dynarend_data.records.samples import plan_samples
 from dynarend_data.validate.run import validate
 
 CFG = dict(resolution=32, max_points=1500, generated_views=0, shard_size=400_000)

@@ -56,8 +56,8 @@ def sound_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def sound_records(sound_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Records built from :func:`sound_dataset` (read-only), several shards."""
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
 
     out = tmp_path_factory.mktemp("validate_rec") / "rec"
     build_records(RecordsConfig(**RECORDS), sound_dataset, out)
@@ -67,8 +67,8 @@ def sound_records(sound_dataset: Path, tmp_path_factory: pytest.TempPathFactory)
 @pytest.fixture(scope="session")
 def sound_png_records(sound_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Records with the default PNG image members, built from :func:`sound_dataset` (read-only)."""
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
 
     out = tmp_path_factory.mktemp("validate_png_rec") / "rec"
     build_records(RecordsConfig(**{**RECORDS, "rgb_codec": "png", "depth_codec": "png"}), sound_dataset, out)

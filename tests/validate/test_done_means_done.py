@@ -165,8 +165,8 @@ def test_pipeline_marker_fails(intact: tuple[Path, ValidationReport], tmp_path: 
 
 
 def _records(ds: Path, generated_views: int) -> ValidationReport:
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
 
     build_records(RecordsConfig(generated_views=generated_views, **RECORDS), ds, ds / "records")  # type: ignore[arg-type]
     return validate(ds / "records")
