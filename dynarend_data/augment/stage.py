@@ -400,10 +400,9 @@ def _augment_keyframe(
     cameras = with_depth if cfg.base_camera != "random" or not fixed else fixed
     lo, hi = cfg.workspace.lower, cfg.workspace.upper
     center = orbit_center(cfg.center, points=cloud.points, bounds=np.stack([lo, hi]))
-    # "auto" radii depend on the cloud only: computed once per keyframe, shared by its trajectories
-    # (pull-push needs none: "auto" is passed through and computes nothing)
-    pullpush = cfg.splat_method == "pullpush"
-    radii = point_radii(cloud.points) if cfg.splat_radius == "auto" and not pullpush else cfg.splat_radius
+    # "auto" radii depend on the cloud only: computed once per keyframe, shared by its trajectories (both methods
+    # use them: the pull-push's fill reach and surface tolerance)
+    radii = point_radii(cloud.points) if cfg.splat_radius == "auto" else cfg.splat_radius
     # PNG encoding (cv2 releases the GIL) runs on a writer thread while the next trajectory renders; at most two
     # rendered trajectories wait in memory.
     from collections import deque

@@ -49,10 +49,13 @@ distance (not a mean) also covers the sparse direction of rows sampled at a graz
 whose density varies (a close wrist camera beside far fixed ones, voxel-downsampled regions).
 
 ``method="pullpush"`` replaces pass 2 by :mod:`dynarend_data.geometry.pullpush`: a depth-aware pull-push pyramid
-over the z-buffer (no per-point radii needed), then the same outline trim and a 3 x 3 colour blend. It costs a few
-passes over the image pyramid instead of the footprints' neighbourhood loops (2.6x faster than the footprint splat
-on 300k points into 25 poses, plus the radii it does not compute), at 0.47 dB lower PSNR on the synthetic truth and
-with more holes in close-ups (tests/geometry/test_splat_pullpush.py), so the footprint splat stays the default.
+over the z-buffer, whose fill reach and surface tolerance come from the same per-point radii, then the outline trim
+and a 3 x 3 colour blend weighted by the samples' exact positions. It costs a few passes over the image pyramid
+instead of the footprints' neighbourhood loops (several times faster than the footprint splat on 300k points into 25
+poses). On the synthetic truth (tests/geometry/test_splat_pullpush.py) its PSNR equals the footprint's (34.36 dB,
+9 poses of a 30-degree trajectory) with more coverage, and a close-up from the front camera has fewer holes
+(0.0024 vs 0.0089), but a close-up from the left shoulder has 4x the footprint's (0.044 vs 0.011, along outlines
+seen at a grazing angle), so the footprint splat stays the default.
 
 The mask is True exactly where the output shows a point; ``rgb`` and ``depth`` are 0 elsewhere.
 """
@@ -301,9 +304,9 @@ def render_points(
             fraction of their depth (GEN3C's flying-pixel test, on the output: both sides of every silhouette).
         method: pass 2 when splatting: ``"footprint"`` (default; the discs above) or ``"pullpush"``
             (:mod:`dynarend_data.geometry.pullpush`: a depth-aware pull-push pyramid over the z-buffer, several
-            times faster; ``splat_radius="auto"`` then computes no radii, and per-point radii only cap the fill).
-            Measured on the synthetic truth (tests/geometry/test_splat_pullpush.py) it is 0.47 dB PSNR below the
-            footprint splat and leaves more holes in close-ups, so it is not the default.
+            times faster; the radii bound its fill reach and widen its surface tolerance). Measured on the synthetic
+            truth (tests/geometry/test_splat_pullpush.py) it matches the footprint's PSNR but leaves more holes in a
+            close-up from the side, so it is not the default.
 
     Returns:
         The rendered ``rgb``, ``depth`` and ``mask``, numpy on the host.
@@ -337,11 +340,7 @@ def render_points(
     pts, cols = _check_points(points, colors)
     T = _check_poses(poses)
     pullpush = method == "pullpush"
-    # pull-push needs no radii: "auto" leaves the hole sizes to the pyramid's closing test (capped by max_radius_px)
-    radii: np.ndarray | float | None = (
-        None if pullpush and isinstance(splat_radius, str) and splat_radius == "auto"
-        else _resolve_radii(splat_radius, pts)
-    )
+    radii: np.ndarray | float | None = _resolve_radii(splat_radius, pts)
     dev = _resolve_device(device)
     F, H, W = T.shape[0], intrinsics.height, intrinsics.width
 
@@ -380,12 +379,10 @@ def render_points(
         keys32[..., 0] = torch.arange(N, device=dev, dtype=torch.int32)
         for f0 in range(0, F, chunk):
             f1 = min(F, f0 + chunk)
-            hit, idx, z, du, dv = _zbuffer(
-                PT, A[f0:f1], b[f0:f1], keys32, ctx, centred=splat, offsets=splat and not pullpush
-            )
+            hit, idx, z, du, dv = _zbuffer(PT, A[f0:f1], b[f0:f1], keys32, ctx, centred=splat, offsets=splat)
             blended = None
             if splat and pullpush:
-                hit, z, blended = _pullpush(hit, idx, z, r_pts, C, ctx, trim_boundary)
+                hit, z, blended = _pullpush(hit, idx, z, r_pts, C, ctx, trim_boundary, du, dv)
                 idx = idx.clamp_min(0)
             elif splat:
                 assert r_pts is not None
@@ -415,6 +412,8 @@ def _pullpush(
     colors: torch.Tensor,
     ctx: _Ctx,
     trim_boundary: bool,
+    du: torch.Tensor,
+    dv: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Pass 2 of ``method="pullpush"`` for a chunk of poses: pyramid hole filling, then the outline trim.
 
@@ -423,7 +422,13 @@ def _pullpush(
     """
     import torch
 
-    from dynarend_data.geometry.pullpush import PULLPUSH_SURFACE_REL, blend_colours, pullpush_fill, pullpush_levels
+    from dynarend_data.geometry.pullpush import (
+        PULLPUSH_SURFACE_REL,
+        PULLPUSH_TRIM_RADII,
+        blend_samples,
+        pullpush_fill,
+        pullpush_levels,
+    )
 
     f = math.sqrt(ctx.K.fx * ctx.K.fy)
     safe = idx.clamp_min(0)
@@ -431,17 +436,21 @@ def _pullpush(
     rgb = packed.view(torch.uint8).view(*packed.shape, 4)[..., :3].permute(0, 3, 1, 2).float()
     zsafe = torch.where(hit, z, torch.ones((), device=z.device))
     r_px = None if r_pts is None else (r_pts[safe] * f / zsafe).clamp_(max=ctx.max_radius_px)
-    _, mask, z, rgb = pullpush_fill(
-        hit, z, rgb, r_px, levels=pullpush_levels(ctx.max_radius_px), depth_tolerance=ctx.depth_tolerance
+    filled, mask, z, rgb, r_px = pullpush_fill(
+        hit, z, rgb, r_px, levels=pullpush_levels(ctx.max_radius_px), depth_tolerance=ctx.depth_tolerance, focal_px=f
     )
     if trim_boundary:
         if ctx.depth_tolerance is not None:
             tol = torch.full_like(z, ctx.depth_tolerance)
         else:
             tol = max(SURFACE_TOLERANCE_REL, 1.5 * PULLPUSH_SURFACE_REL) * z
+            if r_px is not None:  # or within PULLPUSH_TRIM_RADII point radii (slanted surfaces)
+                tol = torch.maximum(tol, r_px * z * (PULLPUSH_TRIM_RADII / f))
         mask = mask & ~_outline(mask, z, tol)
     if ctx.blend:
-        rgb = blend_colours(rgb, mask)
+        own = mask & ~filled  # samples at their point's exact projection; filled ones at the pixel centre
+        zero = torch.zeros((), device=z.device)
+        rgb = blend_samples(rgb, mask, torch.where(own, du, zero), torch.where(own, dv, zero))
     out = rgb.round_().clamp_(0, 255).to(torch.uint8).permute(0, 2, 3, 1)
     packed = torch.nn.functional.pad(out, (0, 1)).contiguous().view(torch.int32)[..., 0]
     return mask, torch.where(mask, z, torch.zeros((), device=z.device)), packed

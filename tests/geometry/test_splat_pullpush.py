@@ -28,16 +28,17 @@ def test_quality_against_truth_both_methods(scene: Scene) -> None:
     foot = _trajectory_metrics(scene, "footprint")
     pull = _trajectory_metrics(scene, "pullpush")
     print(f"\nfootprint {foot}\npullpush  {pull}")
-    # Measured 2026-12-19: footprint PSNR mean 34.36 dB, pull-push 33.89 dB (-0.47 dB: the 0.3 dB is not
-    # met); precision 0.998 / 0.999; coverage 0.923 / 0.935.
+    # Measured 2026-12-19: footprint PSNR mean 34.36 dB (worst 33.07), pull-push 34.36 dB (worst 33.11); precision
+    # 0.998 / 0.999 (worst 0.996 / 0.994); coverage 0.922 / 0.950. Before the sample-position blend, the 4-parent
+    # closing and the radius tolerances: pull-push 33.85 dB, coverage 0.935.
     assert foot["mean_psnr"] >= 33.5 and foot["worst_precision"] >= 0.99
-    assert pull["mean_psnr"] >= foot["mean_psnr"] - 0.8
-    assert pull["worst_psnr"] >= 30.0
-    assert pull["worst_precision"] >= 0.99 and pull["mean_precision"] >= foot["mean_precision"] - 0.002
-    assert pull["mean_coverage"] >= foot["mean_coverage"] - 0.01
+    assert pull["mean_psnr"] >= foot["mean_psnr"] - 0.3  # the bar
+    assert pull["worst_psnr"] >= 32.5
+    assert pull["worst_precision"] >= 0.99 and pull["mean_precision"] >= foot["mean_precision"] - 0.001
+    assert pull["mean_coverage"] >= foot["mean_coverage"] + 0.01
 
 
-@pytest.mark.parametrize(("base", "foot_max", "pull_max"), [("front", 0.02, 0.08), ("left_shoulder", 0.02, 0.3)])
+@pytest.mark.parametrize(("base", "foot_max", "pull_max"), [("front", 0.02, 0.006), ("left_shoulder", 0.02, 0.06)])
 def test_close_up_hole_fraction_both_methods(scene: Scene, base: str, foot_max: float, pull_max: float) -> None:
     T = scene.base[base].copy()
     T[:3, 3] = scene.center + 0.5 * (T[:3, 3] - scene.center)  # half the distance: the cloud is 2x sparser
@@ -54,8 +55,10 @@ def test_close_up_hole_fraction_both_methods(scene: Scene, base: str, foot_max: 
 
     foot, pull = holes("footprint"), holes("pullpush")
     print(f"\n{base} close-up hole fraction: footprint {foot:.4f}, pullpush {pull:.4f}")
-    # Measured: front 0.0089 / 0.0559, left_shoulder 0.0112 / 0.2566 (the strict 3 x 3 closing of the coarse levels
-    # refuses to fill near the outlines of small objects: the pull-push does not match the footprint here).
+    # Measured 2026-12-19: front 0.0089 / 0.0024, left_shoulder 0.0112 / 0.0443 (before the 4-parent closing and the
+    # radius tolerances: 0.0559 / 0.2566). Left of the shoulder camera the pull-push still leaves 4x the footprint's
+    # holes: strips along the outlines of the cylinder and the cube, seen at a grazing angle, where the closing of the
+    # coarse levels (half a cell wide) refuses to fill; the footprint closes at each disc's own reach.
     assert foot < foot_max and pull < pull_max
 
 
