@@ -2,10 +2,12 @@
 
 :class:`RecordsDataset` reads ``index.json`` and the shards it lists: a small tar header parser (ustar, PAX and
 GNU long names, checksums checked) finds each member's offset without reading data, then one plain read per sample
-fills one buffer that the decoded arrays share. Member names are checked before anything is read: a name
-containing ``..``, an absolute name, or a member that is not a regular file (a link, a device, a folder) is refused
-with :class:`~dynarend_data.errors.RecordsError`, as is a pickle-type member (``.pkl``, ``.pickle``, ``.pyd``,
-``.pt``, ``.pth``): nothing is ever unpickled. ``.npy`` members are decoded by parsing their header (object dtypes are
+fills one buffer that the decoded arrays share. Member names are checked before anything is read, by the rules of
+:mod:`dynarend_data.records.members` (which ``dynarend validate`` applies too): a name containing ``..``, an absolute
+name, a member that is not a regular file (a link, a device, a folder), a name WebDataset's ``base_plus_ext`` does
+not split, a pickle-type member (``.pkl``, ``.pickle``, ``.pyd``, ``.pt``, ``.pth``: nothing is ever unpickled), a
+sample split in two runs or a suffix twice in a sample is refused with
+:class:`~dynarend_data.errors.RecordsError`. ``.npy`` members are decoded by parsing their header (object dtypes are
 refused, as ``np.load(..., allow_pickle=False)`` does), ``.json`` with :mod:`json`, ``.txt`` as text; other members
 stay bytes.
 
@@ -47,6 +49,7 @@ from torch.utils.data import IterableDataset
 from dynarend_data.errors import FormatError, RecordsError
 from dynarend_data.formats.records import RecordsIndex, ShardEntry
 from dynarend_data.records.layout import PICKLE_EXTENSIONS, check_sample_offsets, decode_member, decode_prefix
+from dynarend_data.records.members import MemberGrouper, member_problem
 
 __all__ = ["PICKLE_EXTENSIONS", "RecordsDataset", "decode_member", "scan_shard"]
 
@@ -70,26 +73,14 @@ class _SampleRef:
     members: tuple[_Member, ...]
 
 
-_REGULAR = (b"0", b"\0", b"7")
 _ZERO_BLOCK = bytes(512)
 
 
-def _check_name(shard: Path, name: str, typeflag: bytes) -> tuple[str, str]:
-    """Refuse unsafe members; return ``(prefix, suffix)`` split at the first dot of the basename (WebDataset)."""
-    if ".." in name or name.startswith(("/", "\\")) or (len(name) > 1 and name[1] == ":"):
-        raise RecordsError(f"{shard}: member {name!r}: refusing a name with '..' or an absolute path")
-    if typeflag not in _REGULAR:
-        raise RecordsError(f"{shard}: member {name!r}: refusing a member that is not a regular file (tar type "
-                           f"{typeflag!r})")
-    slash = name.rfind("/")
-    dot = name.find(".", slash + 1)
-    if dot <= slash + 1:
-        raise RecordsError(f"{shard}: member {name!r}: expected <key>.<field>.<ext>, found no key or no extension")
-    ext = name.rsplit(".", 1)[-1].lower()
-    if ext in PICKLE_EXTENSIONS:
-        raise RecordsError(f"{shard}: member {name!r}: refusing a pickle-type member (.{ext}); records never "
-                           f"unpickle")
-    return name[:dot], name[dot + 1 :]
+def _check_name(shard: Path, name: str, typeflag: bytes) -> None:
+    """Refuse a member :func:`~dynarend_data.records.members.member_problem` finds a problem with."""
+    problem = member_problem(name, typeflag)
+    if problem is not None:
+        raise RecordsError(f"{shard}: member {name!r}: {problem[1]}")
 
 
 def _octal(field: bytes, what: str) -> int:
@@ -182,19 +173,19 @@ def scan_shard(path: Path) -> list[_SampleRef]:
         RecordsError: unreadable or truncated tar, unsafe or pickle-type member, a key in two separate runs.
     """
     samples: list[_SampleRef] = []
-    seen: set[str] = set()
+    grouper = MemberGrouper()
     cur: str | None = None
     members: list[_Member] = []
     try:
         with open(path, "rb") as fh:
             for name, typeflag, offset, size in _tar_members(fh, path):
-                prefix, suffix = _check_name(path, name, typeflag)
-                if prefix != cur:
+                _check_name(path, name, typeflag)
+                prefix, suffix, new, problem = grouper.add(name)
+                if problem is not None:
+                    raise RecordsError(f"{path}: {problem}")
+                if new:
                     if cur is not None:
                         samples.append(_SampleRef(cur, tuple(members)))
-                    if prefix in seen:
-                        raise RecordsError(f"{path}: sample {prefix!r} appears twice (members not grouped)")
-                    seen.add(prefix)
                     cur, members = prefix, []
                 members.append(_Member(suffix, offset, size))
     except (OSError, ValueError, UnicodeDecodeError) as err:
@@ -418,12 +409,16 @@ class RecordsDataset(IterableDataset):
             return known, region
         prefix: str | None = None
         members: list[_Member] = []
+        grouper = MemberGrouper()
         try:
             for name, typeflag, offset, size in _tar_headers(lambda p, n: bytes(region[p : p + n]), len(region)):
-                pre, suffix = _check_name(path, name, typeflag)
+                _check_name(path, name, typeflag)
+                pre, suffix, _, problem = grouper.add(name)
                 if prefix not in (None, pre):
                     raise ValueError(f"sample {j} holds members of {prefix!r} and {pre!r}: index.json's "
                                      f"sample_offsets do not match the shard")
+                if problem is not None:
+                    raise RecordsError(f"{path}: {problem}")
                 prefix = pre
                 members.append(_Member(suffix, start + offset, size))
         except (ValueError, UnicodeDecodeError) as err:

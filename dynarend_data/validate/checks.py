@@ -46,7 +46,7 @@ import statistics
 import tarfile
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -1119,22 +1119,6 @@ def _check_trajectory(
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9_.%\-/]+$")
 
 
-def _unsafe_reason(name: str) -> str | None:
-    """Return why a tar member name is unsafe, or None."""
-    if name.startswith("/") or re.match(r"^[A-Za-z]:", name):
-        return "an absolute path"
-    parts = PurePosixPath(name).parts
-    if ".." in parts or "\\" in name:
-        return "a path leaving the folder ('..' or a backslash)"
-    return None
-
-
-def _split_member(name: str) -> tuple[str, str] | None:
-    """Split a member name into (sample prefix, suffix) as WebDataset does (first dot of the basename)."""
-    m = re.match(r"^((?:.*/|)[^./]+)\.([^/]*)$", name)
-    return (m.group(1), m.group(2)) if m else None
-
-
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with path.open("rb") as fh:
@@ -1153,47 +1137,38 @@ class _Sample:
 
 def _iter_samples(path: Path, report: ValidationReport) -> Iterator[_Sample]:
     """Yield a shard's samples in order, recording member problems; stops (with an error) at a corrupt tar."""
+    from dynarend_data.records.members import MemberGrouper, member_problem
+
     where = path
     current: _Sample | None = None
-    done: set[str] = set()
+    grouper = MemberGrouper()
+    samples = 0
     try:
         with tarfile.open(path, mode="r|") as tar:
             for info in tar:
-                reason = _unsafe_reason(info.name)
-                if reason is not None:
-                    report.error("members", where, f"member {info.name!r}: unsafe name ({reason})")
+                problem = member_problem(info.name, info.type)
+                if problem is not None:  # what the reader refuses (records.members): an error, and skipped here
+                    report.error("members", where, f"member {info.name!r}: {problem[1]}")
                     continue
                 if not _SAFE_NAME.match(info.name):
                     report.warning("members", where, f"member {info.name!r}: characters outside "
                                    "[A-Za-z0-9_.%-/] (some tools mangle them)")
-                if info.isdir():
-                    continue
-                if not info.isfile():
-                    report.error("members", where, f"member {info.name!r}: expected a regular file, found a link or "
-                                 "device")
-                    continue
-                split = _split_member(info.name)
-                if split is None:
-                    report.warning("members", where, f"member {info.name!r}: no '<key>.<field>' name; readers skip it")
-                    continue
-                prefix, suffix = split
+                prefix, suffix, new, grouping = grouper.add(info.name)
+                if grouping is not None:
+                    report.error("members", where, grouping)
                 fh = tar.extractfile(info)
                 data = fh.read() if fh is not None else b""
                 if len(data) != info.size:
                     raise tarfile.ReadError(f"member {info.name!r} ends early ({len(data)} of {info.size} bytes)")
-                if current is None or prefix != current.prefix:
+                if new:
                     if current is not None:
                         yield current
-                    if prefix in done:
-                        report.error("members", where, f"sample {prefix!r}: members not contiguous (WebDataset would "
-                                     "read two samples)")
-                    done.add(prefix)
+                    samples += 1
                     current = _Sample(prefix)
-                if suffix in current.members:
-                    report.error("members", where, f"sample {prefix!r}: member {suffix!r} appears twice")
+                assert current is not None
                 current.members[suffix] = data
     except (tarfile.TarError, EOFError, OSError, ValueError) as err:
-        complete = len(done) - (1 if current is not None else 0)
+        complete = samples - (1 if current is not None else 0)
         report.error("shards", where, f"cannot read the tar after {complete} complete sample(s): "
                      f"{type(err).__name__}: {err}")
         return
