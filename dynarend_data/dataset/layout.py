@@ -21,6 +21,7 @@ from pathlib import Path
 __all__ = [
     "AUGMENT_DEPTH_SCALE",
     "AUGMENT_DIR",
+    "CLOUD_FILE",
     "DATASET_FILE",
     "EPISODES_DIR",
     "EPISODE_FILE",
@@ -45,6 +46,8 @@ EPISODE_FILE = "episode.json"
 KEYFRAMES_FILE = "keyframes.json"
 AUGMENT_DIR = "augment"
 TRAJECTORY_FILE = "poses.json"
+#: The fused input cloud of one keyframe: ``DATASET/augment/<episode>/<keyframe:06d>/cloud.ply``.
+CLOUD_FILE = "cloud.ply"
 
 STORE_FORMAT = "dynarend.episode_store"
 STORE_VERSION = 2

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dynarend_data.dataset.layout import CLOUD_FILE, keyframe_dir
 from dynarend_data.errors import ExportError
 from dynarend_data.geometry.pointcloud import PointCloud, Workspace
 
@@ -84,7 +85,7 @@ def keyframe_cloud(dataset: Path, reader: Any, k: int, *, workspace: Workspace |
     from dynarend_data.errors import GeometryError
     from dynarend_data.geometry.pointcloud import fuse_episode_frame
 
-    ply = Path(dataset) / "augment" / reader.id / f"{k:06d}" / "cloud.ply"
+    ply = keyframe_dir(Path(dataset), reader.id, k) / CLOUD_FILE
     try:
         if ply.exists():
             return PointCloud.load_ply(ply)

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from dynarend_data.dataset.layout import episode_augment_dir
 from dynarend_data.errors import DynarendError
 from dynarend_data.progress import track
 
@@ -137,7 +138,7 @@ def _episode_pages(ep_dir: Path, dataset: Path, tmp: Path) -> EpisodeSummary:
         summary.images.append(("keyframe timeline", rel))
     except DynarendError as err:  # e.g. an episode without robot state: the page says why there is no timeline
         info["timeline_error"] = str(err)
-    aug_root = dataset / "augment" / reader.id
+    aug_root = episode_augment_dir(dataset, reader.id)
     if aug_root.is_dir():
         base_cam = reader.cameras[0]
         for kf_dir in sorted(p for p in aug_root.iterdir() if p.is_dir() and p.name.isdigit()):

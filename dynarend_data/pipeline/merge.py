@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from dynarend_data import __version__
+from dynarend_data.dataset.layout import EPISODE_FILE, EPISODES_DIR, episode_augment_dir, episode_dir
 from dynarend_data.errors import ConfigError, DynarendError, PipelineError
 from dynarend_data.formats.common import StageRecord
 from dynarend_data.formats.dataset import DatasetManifest
@@ -99,7 +100,7 @@ def merge_dataset(job: Job, ids: Sequence[str], *, changed: bool) -> tuple[Path,
     current = None
     with contextlib.suppress(DynarendError):
         current = DatasetManifest.load(out / DatasetManifest.FILENAME)
-    complete = all((out / "episodes" / e / "episode.json").is_file() for e in ids)
+    complete = all((episode_dir(out, e) / EPISODE_FILE).is_file() for e in ids)
     if not changed and current is not None and complete and _strip_times(current) == _strip_times(manifest):
         return out, False
     with contextlib.suppress(OSError):  # temporaries of a merge that was killed
@@ -107,12 +108,12 @@ def merge_dataset(job: Job, ids: Sequence[str], *, changed: bool) -> tuple[Path,
             if p.name.startswith(f".{out.name}.") and p.name.endswith(".partial"):
                 shutil.rmtree(p, ignore_errors=True)
     with atomic_output(out, overwrite=True, is_dir=True) as tmp:
-        (tmp / "episodes").mkdir(parents=True)
+        (tmp / EPISODES_DIR).mkdir(parents=True)
         for eid in sorted(ids):
             ds = job.work / eid / "dataset"
-            link_tree(ds / "episodes" / eid, tmp / "episodes" / eid)
-            if (ds / "augment" / eid).is_dir():
-                link_tree(ds / "augment" / eid, tmp / "augment" / eid)
+            link_tree(episode_dir(ds, eid), episode_dir(tmp, eid))
+            if episode_augment_dir(ds, eid).is_dir():
+                link_tree(episode_augment_dir(ds, eid), episode_augment_dir(tmp, eid))
         manifest.save(tmp / DatasetManifest.FILENAME)
     return out, True
 

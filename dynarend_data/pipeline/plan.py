@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from dynarend_data.dataset.hashes import augment_input_hash, keyframes_input_hash
+from dynarend_data.dataset.layout import EPISODE_FILE, KEYFRAMES_FILE, augment_dir, episode_dir
 from dynarend_data.errors import DynarendError, PipelineError
 from dynarend_data.formats.dataset import DatasetManifest
 from dynarend_data.formats.pipeline import STAGE_NAMES
@@ -194,7 +195,7 @@ def _plan_one(src: Source, job: Job, force: Sequence[str], hashes: HashCache, th
     cfgs = job.configs
     work = job.work / src.id
     ds = work / "dataset"
-    ep = ds / "episodes" / src.id
+    ep = episode_dir(ds, src.id)
     man = _load_manifest(ds / DatasetManifest.FILENAME)
     steps: list[Step] = []
     upstream: str | None = None  # the first stage that runs
@@ -231,7 +232,7 @@ def _plan_one(src: Source, job: Job, force: Sequence[str], hashes: HashCache, th
         except OSError:  # unreadable now: ingest runs and reports it, naming the file
             source = ""
         why = recorded("ingest", cfgs.hash("ingest"), source)
-        if why is None and ([e.id for e in man.episodes] != [src.id] or not (ep / "episode.json").is_file()):
+        if why is None and ([e.id for e in man.episodes] != [src.id] or not (ep / EPISODE_FILE).is_file()):
             why = "output incomplete"
         add("ingest", why)
     # keyframe
@@ -239,12 +240,12 @@ def _plan_one(src: Source, job: Job, force: Sequence[str], hashes: HashCache, th
         add("keyframe", None, True)
     else:
         why = recorded("keyframe", cfgs.hash("keyframe"), _keyframe_input_hash(ep))
-        if why is None and not (ep / "keyframes.json").is_file():
+        if why is None and not (ep / KEYFRAMES_FILE).is_file():
             why = "output incomplete"
         add("keyframe", why, True)
     # augment
     if cfgs.augment is None:
-        stale = (ds / "augment").exists() or (man is not None and "augment" in man.stages)
+        stale = augment_dir(ds).exists() or (man is not None and "augment" in man.stages)
         if "augment" in force:
             raise PipelineError(f"--force augment: the augment stage is off in {job.path} (stages.augment)")
         if stale:

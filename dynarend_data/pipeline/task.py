@@ -69,12 +69,13 @@ def _keyframe(spec: TaskSpec, step: Step, warnings: list[str]) -> None:
 
 def _augment(spec: TaskSpec, step: Step, warnings: list[str]) -> None:
     from dynarend_data.dataset.hashes import augment_input_hash
+    from dynarend_data.dataset.layout import augment_dir, episode_dir
     from dynarend_data.formats.base import config_hash
     from dynarend_data.formats.dataset import DatasetManifest
 
     cfg = spec.configs.augment
     if cfg is None:  # the stage is off: remove what an earlier run with it on wrote
-        shutil.rmtree(spec.dataset / "augment", ignore_errors=True)
+        shutil.rmtree(augment_dir(spec.dataset), ignore_errors=True)
         path = spec.dataset / DatasetManifest.FILENAME
         man = DatasetManifest.load(path)
         if "augment" in man.stages:
@@ -82,7 +83,7 @@ def _augment(spec: TaskSpec, step: Step, warnings: list[str]) -> None:
         return
     from dynarend_data.augment.stage import run_augment
 
-    marker = {"config_hash": config_hash(cfg), "input_hash": augment_input_hash([spec.dataset / "episodes" / spec.id]),
+    marker = {"config_hash": config_hash(cfg), "input_hash": augment_input_hash([episode_dir(spec.dataset, spec.id)]),
               "started_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
     atomic_write_text(spec.work / AUGMENT_MARKER, json.dumps(marker, indent=1) + "\n")
     report = run_augment(cfg, spec.dataset, overwrite=step.overwrite, log=warnings.append)
