@@ -21,8 +21,8 @@ from torch import Tensor, nn
 from dynarend_data.model.render import sample_triplane
 from dynarend_data.model.triplane import normalize_points
 
-__all__ = ["ActionDecoder", "bins_to_quat_xyzw", "heatmap_targets", "quat_to_bins", "rotation_error_deg",
-           "translation_ce"]
+__all__ = ["ActionDecoder", "bins_to_quat_xyzw", "decode_rotation_bins", "heatmap_targets", "quat_to_bins",
+           "rotation_error_deg", "translation_ce"]
 
 
 def quat_to_bins(quat_xyzw: np.ndarray, bin_deg: float) -> np.ndarray:
@@ -42,8 +42,27 @@ def bins_to_quat_xyzw(bins: np.ndarray, bin_deg: float) -> np.ndarray:
     return matrix_to_quat_xyzw(euler_xyz_to_matrix(np.radians(deg)))
 
 
+def decode_rotation_bins(logits: Tensor, how: str = "argmax") -> np.ndarray:
+    """Euler bin coordinates ``(B, 3) float64`` of rotation logits ``(B, 3, bins)``.
+
+    ``argmax``: each axis's most likely bin (PerAct, the paper). ``mean``: each axis's circular mean under its softmax
+    (``atan2(sum p sin phi, sum p cos phi)`` over the bin centres ``phi``), a fractional bin: the expected angle,
+    which for a broad unimodal distribution is far nearer the truth than its noisy peak. Both decode through
+    :func:`bins_to_quat_xyzw` (fractional bins included).
+    """
+    if how == "argmax":
+        return logits.argmax(dim=-1).cpu().numpy().astype(np.float64)
+    if how != "mean":
+        raise ValueError(f"decode_rotation_bins: how must be 'argmax' or 'mean', found {how!r}")
+    n = logits.shape[-1]
+    p = logits.float().softmax(dim=-1).cpu().numpy().astype(np.float64)
+    phi = 2.0 * np.pi * np.arange(n) / n
+    ang = np.arctan2((p * np.sin(phi)).sum(axis=-1), (p * np.cos(phi)).sum(axis=-1))
+    return np.asarray(np.mod(ang / (2.0 * np.pi) * n, n))
+
+
 def rotation_error_deg(bins: np.ndarray, quat_xyzw: np.ndarray, bin_deg: float) -> np.ndarray:
-    """Geodesic angle in degrees between the rotations of ``bins (..., 3)`` and ``quat_xyzw (..., 4)``."""
+    """Geodesic angle in degrees between the rotations of ``bins (..., 3)`` (fractional too) and ``quat_xyzw``."""
     from dynarend_data.geometry.se3 import quat_xyzw_to_matrix, rotation_distance
 
     Rp = quat_xyzw_to_matrix(bins_to_quat_xyzw(bins, bin_deg))

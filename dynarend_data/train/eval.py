@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dynarend_data.model.action import ActionDecoder, rotation_error_deg
+from dynarend_data.model.action import ActionDecoder, decode_rotation_bins, rotation_error_deg
 from dynarend_data.model.dynarend import DynaRend
 from dynarend_data.records.reader import RecordsDataset
 from dynarend_data.train.data import PrepConfig, _valid_pixels, collate, prepare_sample, view_rays
@@ -183,7 +183,7 @@ def evaluate(model: DynaRend, records: RecordsDataset, positions: Sequence[int] 
     npx: dict[str, int] = {"t": 0, "k": 0}
     rel_sum, rel_n = 0.0, 0
     diag = {k: 0.0 for k in ("oracle", "oracle_w", "head", "band")}
-    trans, rot_ok, rot_err, grip_ok = [], [], [], []
+    trans, rot_ok, rot_err, rot_err_mean, grip_ok = [], [], [], [], []
     images: list[EvalImage] = []
     try:
         for s in records.iter_positions(np.asarray(positions, dtype=np.int64)):
@@ -218,10 +218,12 @@ def evaluate(model: DynaRend, records: RecordsDataset, positions: Sequence[int] 
                 pos = ActionDecoder.decode_position(logits, model.lo, model.hi)
                 rl, gl = model.action.query(fut, pos, model.lo, model.hi)
                 trans.append(float((pos[0] - batch["action_pos"][0]).norm()))
-                bins = rl.argmax(dim=-1)[0].cpu().numpy()
+                bins = decode_rotation_bins(rl)[0]
                 rot_ok.append(float(np.all(bins == row["rot_bins"])))
-                rot_err.append(float(rotation_error_deg(bins, row["action_quat"].astype(np.float64),
-                                                        prep.rotation_bin_deg)))
+                q_true = row["action_quat"].astype(np.float64)
+                rot_err.append(float(rotation_error_deg(bins, q_true, prep.rotation_bin_deg)))
+                rot_err_mean.append(float(rotation_error_deg(decode_rotation_bins(rl, "mean")[0], q_true,
+                                                             prep.rotation_bin_deg)))
                 if bool(row.get("gripper_known", True)):  # an unknown gripper (-1 in the records) is not scored
                     grip_ok.append(float(int(gl.argmax(dim=-1)[0]) == int(row["gripper"])))
     finally:
@@ -243,7 +245,7 @@ def evaluate(model: DynaRend, records: RecordsDataset, positions: Sequence[int] 
     if actions and trans:
         m |= {"trans_err_m": float(np.mean(trans)), "trans_err_median_m": float(np.median(trans)),
               "rot_acc": float(np.mean(rot_ok)),
-              "rot_err_deg": float(np.mean(rot_err))}
+              "rot_err_deg": float(np.mean(rot_err)), "rot_err_mean_deg": float(np.mean(rot_err_mean))}
         if grip_ok:
             m["gripper_acc"] = float(np.mean(grip_ok))
         if baseline_positions is not None and len(baseline_positions):
