@@ -43,14 +43,12 @@ from collections.abc import Sequence
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from dynarend_data.errors import GeometryError
 from dynarend_data.geometry.se3 import as_transform, axis_angle_to_matrix, look_at
 
 __all__ = [
     "ELEVATION_LIMIT_DEG",
-    "OrbitConfig",
     "OrbitTrajectory",
     "choose_base_camera",
     "orbit_center",
@@ -64,27 +62,6 @@ ELEVATION_LIMIT_DEG = 80.0
 _WORLD_UP = np.array([0.0, 0.0, 1.0])
 _VERTICAL_SIN = 1e-9  # |sin(angle)| between a view axis and up below which it counts as parallel (as look_at)
 _MIN_RADIUS_M = 1e-6
-
-
-class OrbitConfig(BaseModel):
-    """How perturbed-pose trajectories are drawn (frozen; validated at construction).
-
-    Attributes:
-        frames: poses per trajectory F, the base pose included (PAPER_NOTES: 25).
-        max_angle_deg: largest offset of the target view in azimuth and in elevation, degrees, in (0, 90).
-        center: orbit centre: ``"workspace"`` (centre of the workspace bounds) or ``"cloud"`` (the fused cloud's
-            per-axis median, :func:`robust_centroid`).
-        base_camera: name of the input camera the trajectory starts at, or ``"random"`` (one per trajectory).
-        seed: seed of the trajectory generator.
-    """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    frames: int = Field(25, ge=2, le=10_000)
-    max_angle_deg: float = Field(30.0, gt=0.0, lt=90.0)
-    center: Literal["workspace", "cloud"] = "cloud"
-    base_camera: str = Field("random", min_length=1)
-    seed: int = 0
 
 
 class OrbitTrajectory(NamedTuple):
@@ -130,7 +107,7 @@ def orbit_center(
     points: Any = None,
     bounds: Any = None,
 ) -> np.ndarray:
-    """Return the orbit centre for :attr:`OrbitConfig.center`.
+    """Return the orbit centre for ``AugmentConfig.center`` (:class:`dynarend_data.augment.stage.AugmentConfig`).
 
     Args:
         mode: ``"workspace"`` (centre of ``bounds``) or ``"cloud"`` (:func:`robust_centroid` of ``points``).

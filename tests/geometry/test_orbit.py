@@ -8,13 +8,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
+from dynarend_data.augment.stage import AugmentConfig
 from dynarend_data.errors import GeometryError
 from dynarend_data.formats.augment import AugmentTrajectory
 from dynarend_data.formats.common import CameraCalibration
 from dynarend_data.geometry import se3
 from dynarend_data.geometry.orbit import (
     ELEVATION_LIMIT_DEG,
-    OrbitConfig,
     OrbitTrajectory,
     choose_base_camera,
     orbit_center,
@@ -189,7 +189,7 @@ def test_max_angle_outside_0_90_is_refused(bad: float) -> None:
     with pytest.raises(GeometryError, match="max_angle_deg"):
         _traj(_fixed_pose("front"), 0, bad)
     with pytest.raises(ValidationError):
-        OrbitConfig(max_angle_deg=bad)
+        AugmentConfig(max_angle_deg=bad)
 
 
 def test_bad_inputs_are_refused() -> None:
@@ -207,14 +207,14 @@ def test_bad_inputs_are_refused() -> None:
 
 
 def test_config_defaults_and_strictness() -> None:
-    cfg = OrbitConfig()
+    cfg = AugmentConfig()  # the orbit settings live in the augment stage's config (the one that uses them)
     assert (cfg.frames, cfg.max_angle_deg, cfg.center, cfg.base_camera) == (25, 30.0, "cloud", "random")
     with pytest.raises(ValidationError):
-        OrbitConfig(frame=25)  # type: ignore[call-arg]
+        AugmentConfig(frame=25)  # type: ignore[call-arg]
     with pytest.raises(ValidationError):
-        OrbitConfig(center="table")  # type: ignore[arg-type]
+        AugmentConfig(center="table")  # type: ignore[arg-type]
     with pytest.raises(ValidationError):
-        OrbitConfig(frames=1)
+        AugmentConfig(frames=1)
     with pytest.raises(ValidationError):
         cfg.frames = 3  # type: ignore[misc]
 
