@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
+import io
 import shutil
+import tarfile
 from pathlib import Path
 
 import cv2
@@ -13,6 +16,7 @@ from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.formats.augment import AugmentTrajectory, GeneratedOutput
 from dynarend_data.formats.common import CameraCalibration
 from dynarend_data.formats.keyframes import KeyframesManifest
+from dynarend_data.formats.records import RecordsIndex, ShardEntry
 from dynarend_data.ingest.run import IngestConfig, run_ingest
 from dynarend_data.synthetic.config import SynthConfig
 from dynarend_data.synthetic.episode import generate_episode
@@ -123,3 +127,30 @@ def built_records(records_dataset: Path, tmp_path_factory: pytest.TempPathFactor
     out = tmp_path_factory.mktemp("records") / "rec"
     report = build_records(cfg, records_dataset, out)
     return cfg, out, report
+
+
+def _tar_records(root: Path, members: list[tuple[str, bytes]], *, kind: bytes = tarfile.REGTYPE) -> Path:
+    """A records folder of one shard holding ``members`` in order, named as given, and an ``index.json`` for it."""
+    root.mkdir()
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w", format=tarfile.PAX_FORMAT) as tf:
+        for name, data in members:
+            info = tarfile.TarInfo(name)
+            info.type = kind
+            if kind == tarfile.SYMTYPE:
+                info.linkname = "/etc/passwd"
+            else:
+                info.size = len(data)
+            tf.addfile(info, io.BytesIO(data) if kind == tarfile.REGTYPE else None)
+    data = buf.getvalue()
+    (root / "shard-000000.tar").write_bytes(data)
+    RecordsIndex(dataset_hash="x", config_hash="y", total_samples=1, bytes_per_sample=len(data),
+                 shards=[ShardEntry(name="shard-000000.tar", samples=1, bytes=len(data),
+                                    sha256=hashlib.sha256(data).hexdigest())]).save(root / "index.json")
+    return root
+
+
+@pytest.fixture
+def tar_records():
+    """Factory ``(root, [(name, bytes), ...], kind=tarfile.REGTYPE) -> root``: one hand-made shard, any names."""
+    return _tar_records

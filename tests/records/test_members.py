@@ -3,39 +3,18 @@ splits them (``webdataset.tariterators.base_plus_ext``)."""
 
 from __future__ import annotations
 
-import hashlib
-import io
-import tarfile
 from pathlib import Path
 
 import pytest
 from webdataset.tariterators import base_plus_ext as wds_base_plus_ext
 
 from dynarend_data.errors import RecordsError
-from dynarend_data.formats.records import RecordsIndex, ShardEntry
 from dynarend_data.records.members import base_plus_ext, member_problem
 from dynarend_data.records.reader import scan_shard
 from dynarend_data.validate.run import validate
 
 NAMES = ["ep__000000.meta.json", "ep__000000.t.rgb.png", "a.b/ep__000000.x.npy", "a.b/c.d/ep__000001.meta.json",
          "ep__000000", "a.b/c", "a/.x.npy", ".x.npy", "ep__000000.", "dir/ep__000000.X.NPY"]
-
-
-def _records(root: Path, members: list[tuple[str, bytes]]) -> Path:
-    """A records folder of one shard holding ``members`` in order (names as given, regular files)."""
-    root.mkdir()
-    buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w", format=tarfile.PAX_FORMAT) as tf:
-        for name, data in members:
-            info = tarfile.TarInfo(name)
-            info.size = len(data)
-            tf.addfile(info, io.BytesIO(data))
-    data = buf.getvalue()
-    (root / "shard-000000.tar").write_bytes(data)
-    RecordsIndex(dataset_hash="x", config_hash="y", total_samples=1, bytes_per_sample=len(data),
-                 shards=[ShardEntry(name="shard-000000.tar", samples=1, bytes=len(data),
-                                    sha256=hashlib.sha256(data).hexdigest())]).save(root / "index.json")
-    return root
 
 
 def _both(root: Path) -> tuple[str | None, list[str]]:
@@ -83,10 +62,10 @@ CASES = {
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_reader_and_validate_agree(case, tmp_path):
+def test_reader_and_validate_agree(case, tar_records, tmp_path):
     """Validate reports a members error exactly when the reader refuses the shard, with the same message."""
     members, expected = CASES[case]
-    refused, errors = _both(_records(tmp_path / "r", members))
+    refused, errors = _both(tar_records(tmp_path / "r", members))
     if expected is None:
         assert refused is None and errors == []
     else:

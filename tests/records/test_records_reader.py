@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import io
 import pickle
 import tarfile
@@ -14,7 +13,7 @@ import pytest
 import torch
 
 from dynarend_data.errors import RecordsError
-from dynarend_data.formats.records import RecordsIndex, ShardEntry
+from dynarend_data.formats.records import RecordsIndex
 from dynarend_data.records.reader import RecordsDataset, decode_member, scan_shard
 
 
@@ -91,26 +90,6 @@ def test_skip_after_equal_consumption_by_ranks_and_workers_is_exact(built_record
     assert sorted(rest) == sorted(order[n:])
 
 
-def _evil_records(root: Path, members: dict[str, bytes], *, kind: bytes = tarfile.REGTYPE) -> Path:
-    root.mkdir()
-    buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w", format=tarfile.PAX_FORMAT) as tf:
-        for name, data in members.items():
-            info = tarfile.TarInfo(name)
-            info.type = kind
-            if kind == tarfile.SYMTYPE:
-                info.linkname = "/etc/passwd"
-            else:
-                info.size = len(data)
-            tf.addfile(info, io.BytesIO(data) if kind == tarfile.REGTYPE else None)
-    data = buf.getvalue()
-    (root / "shard-000000.tar").write_bytes(data)
-    RecordsIndex(dataset_hash="x", config_hash="y", total_samples=1, bytes_per_sample=len(data),
-                 shards=[ShardEntry(name="shard-000000.tar", samples=1, bytes=len(data),
-                                    sha256=hashlib.sha256(data).hexdigest())]).save(root / "index.json")
-    return root
-
-
 def _npy(arr: np.ndarray, **kw) -> bytes:
     b = io.BytesIO()
     np.save(b, arr, **kw)
@@ -118,8 +97,8 @@ def _npy(arr: np.ndarray, **kw) -> bytes:
 
 
 @pytest.mark.parametrize("name", ["../evil.npy", "/abs.npy", "a/../../evil.npy", "ep__000000.x..npy"])
-def test_member_names_leaving_the_folder_are_refused(tmp_path, name):
-    root = _evil_records(tmp_path / "r", {name: _npy(np.zeros(3))})
+def test_member_names_leaving_the_folder_are_refused(tar_records, tmp_path, name):
+    root = tar_records(tmp_path / "r", [(name, _npy(np.zeros(3)))])
     with pytest.raises(RecordsError, match=r"'\.\.' or an absolute path"):
         list(RecordsDataset(root))
     with pytest.raises(RecordsError):
@@ -127,8 +106,8 @@ def test_member_names_leaving_the_folder_are_refused(tmp_path, name):
     assert not (tmp_path / "evil.npy").exists()
 
 
-def test_links_are_refused(tmp_path):
-    root = _evil_records(tmp_path / "r", {"ep__000000.x.npy": b""}, kind=tarfile.SYMTYPE)
+def test_links_are_refused(tar_records, tmp_path):
+    root = tar_records(tmp_path / "r", [("ep__000000.x.npy", b"")], kind=tarfile.SYMTYPE)
     with pytest.raises(RecordsError, match="not a regular file"):
         list(RecordsDataset(root))
 
@@ -142,10 +121,10 @@ class _Payload:
 
 
 @pytest.mark.parametrize("ext", ["pkl", "pyd", "pickle", "pth"])
-def test_pickles_are_never_loaded(tmp_path, ext):
+def test_pickles_are_never_loaded(tar_records, tmp_path, ext):
     marker = tmp_path / "unpickled"
     payload = pickle.dumps(_Payload(marker))
-    root = _evil_records(tmp_path / "r", {"ep__000000.meta.json": b"{}", f"ep__000000.data.{ext}": payload})
+    root = tar_records(tmp_path / "r", [("ep__000000.meta.json", b"{}"), (f"ep__000000.data.{ext}", payload)])
     with pytest.raises(RecordsError, match="pickle"):
         list(RecordsDataset(root))
     with pytest.raises(RecordsError, match="pickle"):
@@ -153,10 +132,10 @@ def test_pickles_are_never_loaded(tmp_path, ext):
     assert not marker.exists()
 
 
-def test_object_npy_is_refused(tmp_path):
+def test_object_npy_is_refused(tar_records, tmp_path):
     marker = tmp_path / "unpickled"
     data = _npy(np.array([_Payload(marker)], dtype=object), allow_pickle=True)
-    root = _evil_records(tmp_path / "r", {"ep__000000.x.npy": data})
+    root = tar_records(tmp_path / "r", [("ep__000000.x.npy", data)])
     with pytest.raises(RecordsError, match=r"not a plain \.npy"):
         list(RecordsDataset(root))
     assert not marker.exists()
