@@ -26,7 +26,7 @@ def run_validate(args: argparse.Namespace) -> int:
 
     from dynarend_data.errors import ConfigError
     from dynarend_data.formats.base import describe_validation_error
-    from dynarend_data.validate.checks import ValidateConfig
+    from dynarend_data.validate.config import ValidateConfig
     from dynarend_data.validate.run import validate
 
     try:

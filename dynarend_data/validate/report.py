@@ -8,12 +8,14 @@ depth agreement of each camera pair, the fraction of frames whose end effector a
 from __future__ import annotations
 
 import json
+import statistics
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-__all__ = ["SEVERITIES", "Finding", "Severity", "ValidationReport"]
+__all__ = ["SEVERITIES", "Finding", "Severity", "ValidationReport", "load_manifest", "summary_stats"]
 
 Severity = Literal["error", "warning", "info"]
 SEVERITIES: tuple[Severity, ...] = ("error", "warning", "info")
@@ -218,3 +220,23 @@ def _short(value: Any) -> str:
     if isinstance(value, list | tuple):
         return "[" + ", ".join(_short(v) for v in value) + "]"
     return str(value)
+
+
+def load_manifest(cls: type[Any], path: Path, report: ValidationReport, *, required: bool = True) -> Any:
+    """Load a manifest; record an error (``manifest``, or ``files`` when missing) and return None on failure."""
+    from dynarend_data.errors import DynarendError
+
+    if not path.is_file():
+        if required:
+            report.error("files", path, f"expected a {cls.FORMAT} manifest, found no such file")
+        return None
+    try:
+        return cls.load(path)
+    except DynarendError as err:
+        report.error("manifest", path, str(err).removeprefix(f"{path}: "))
+        return None
+
+
+def summary_stats(values: Sequence[float]) -> dict[str, float]:
+    """Return ``{"min", "median", "max"}`` of a non-empty sequence (a summary figure)."""
+    return {"min": float(min(values)), "median": float(statistics.median(values)), "max": float(max(values))}

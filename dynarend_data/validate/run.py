@@ -11,7 +11,9 @@ from pathlib import Path
 
 from dynarend_data.formats import DatasetManifest, RecordsIndex
 from dynarend_data.progress import note
-from dynarend_data.validate.checks import ValidateConfig, check_dataset, check_records
+from dynarend_data.validate.config import ValidateConfig
+from dynarend_data.validate.dataset_checks import check_dataset
+from dynarend_data.validate.records_checks import check_records
 from dynarend_data.validate.report import ValidationReport
 
 __all__ = ["detect_kind", "validate", "write_plots"]
@@ -36,7 +38,7 @@ def validate(path: Path, *, plots: Path | None = None, config: ValidateConfig | 
         path: a dataset folder (with ``dataset.json``) or a records folder (with ``index.json``).
         plots: a folder to write ``report.json``, ``report.txt``, ``keyframes_per_episode.png`` and
             ``mask_coverage.png`` into (created; needs matplotlib); None writes nothing.
-        config: thresholds (:class:`~dynarend_data.validate.checks.ValidateConfig` defaults when None).
+        config: thresholds (:class:`~dynarend_data.validate.config.ValidateConfig` defaults when None).
 
     Returns:
         The report. A path that is neither kind gives a report with one error.

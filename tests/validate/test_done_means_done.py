@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from dynarend_data.formats import AugmentTrajectory, DatasetManifest, KeyframesManifest
-from dynarend_data.validate.checks import ValidateConfig
+from dynarend_data.validate.config import ValidateConfig
 from dynarend_data.validate.report import ValidationReport
 from dynarend_data.validate.run import validate
 

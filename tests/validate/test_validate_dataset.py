@@ -13,7 +13,8 @@ from validate_helpers import cli, edit_json, episode_dir, tree_digest
 
 from dynarend_data.formats.augment import AugmentTrajectory
 from dynarend_data.formats.common import CameraCalibration
-from dynarend_data.validate.checks import ValidateConfig, cross_camera_consistency
+from dynarend_data.validate.config import ValidateConfig
+from dynarend_data.validate.geometry_checks import cross_camera_consistency
 from dynarend_data.validate.run import validate
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from validate_helpers import cli, edit_json, rewrite_shard, tree_digest
 
-from dynarend_data.validate.checks import ValidateConfig
+from dynarend_data.validate.config import ValidateConfig
 from dynarend_data.validate.run import validate
 
 
