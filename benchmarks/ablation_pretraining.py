@@ -111,6 +111,11 @@ class Stages:
         doc = json.loads(p.read_text())
         return doc if doc.get("key") == key else None
 
+    def done_key(self, name: str) -> str | None:
+        """The key stage ``name`` last ran with (None: never)."""
+        p = self.dir / f"{name}.json"
+        return str(json.loads(p.read_text())["key"]) if p.is_file() else None
+
     def mark(self, name: str, key: str, seconds: float, **payload: Any) -> None:
         """Record stage ``name`` as done with ``key``."""
         tmp = self.dir / f".{name}.json.tmp"
@@ -300,6 +305,25 @@ def evaluate_held_out(run: Path, records: Path, trans_m: float, rot_deg: float) 
             "per_sample": rows}
 
 
+def baselines(records: Path) -> dict[str, float]:
+    """The no-model action baselines of ``dynarend eval`` on the held-out samples (the training samples as memory).
+
+    ``nn_*``: the action of the training sample nearest by end-effector state and gripper; ``mode_*``: the most
+    common training bins / gripper target; ``mean_trans_err_m``: the mean training target (means only: no success).
+    """
+    from dynarend_data.model.config import model_config
+    from dynarend_data.train.eval import action_baselines
+    from dynarend_data.train.loop import action_positions, open_records, split_samples
+
+    def quiet(_msg: str) -> None:
+        pass
+
+    ds = open_records(records, verify=False)
+    train_pos, held, _how = split_samples(ds.index, 10)  # the episode-level split: holdout_every is not used
+    return action_baselines(ds, action_positions(ds, train_pos, "training", quiet),
+                            action_positions(ds, held, "held-out", quiet), model_config("tiny").rotation_bin_deg)
+
+
 # ----------------------------------------------------------------------------------------------------- report
 METRICS = (("trans_err_m", "translation error (m)", 3), ("rot_err_deg", "rotation error (deg)", 1),
            ("gripper_acc", "gripper accuracy", 2), ("success", "success rate", 2))
@@ -317,14 +341,20 @@ def summarise(per_seed: dict[str, dict[int, dict[str, Any]]]) -> dict[str, dict[
     return out
 
 
-def table(summary: dict[str, dict[str, dict[str, float]]], n_seeds: int, n_samples: int) -> str:
-    """The markdown table: mean (min-max) per metric and arm."""
+def table(summary: dict[str, dict[str, dict[str, float]]], n_seeds: int, n_samples: int,
+          base: dict[str, float] | None = None) -> str:
+    """The markdown table: mean (min-max) per metric and arm, then the no-model baselines (:func:`baselines`)."""
     head = "| arm | " + " | ".join(label for _, label, _ in METRICS) + " |"
     lines = [f"Held-out episodes, {n_samples} samples with an action; mean over {n_seeds} seed(s) (min-max).", "",
              head, "|---|" + "---|" * len(METRICS)]
     for arm, ms in summary.items():
         cells = [f"{ms[m]['mean']:.{d}f} ({ms[m]['min']:.{d}f}-{ms[m]['max']:.{d}f})" for m, _, d in METRICS]
         lines.append(f"| {ARM_LABELS[arm]} | " + " | ".join(cells) + " |")
+    if base:
+        lines.append(f"| no model: nearest training sample by state | {base['nn_trans_err_m']:.3f} | "
+                     f"{base['nn_rot_err_deg']:.1f} | {base.get('nn_gripper_acc', float('nan')):.2f} | - |")
+        lines.append(f"| no model: mean target, most common bins and gripper | {base['mean_trans_err_m']:.3f} | "
+                     f"{base['mode_rot_err_deg']:.1f} | {base.get('mode_gripper_acc', float('nan')):.2f} | - |")
     return "\n".join(lines) + "\n"
 
 
@@ -375,9 +405,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 f"gripper {ev['gripper_acc']:.2f}, success {ev['success']:.2f} ({ev['samples']} samples)")
     summary = summarise(per_seed)
     n_samples = next(iter(next(iter(per_seed.values())).values()))["samples"]
-    md = table(summary, len(a.seeds), n_samples)
+    base_path = out / "baselines.json"
+    base = json.loads(base_path.read_text()) if base_path.is_file() else None
+    if base is None or base.get("records_key") != st.done_key("records_real"):
+        base = {**baselines(recs["records_real"]), "records_key": st.done_key("records_real")}
+        base_path.write_text(json.dumps(base, indent=2) + "\n")
+    md = table(summary, len(a.seeds), n_samples, base if "nn_trans_err_m" in base else None)
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()}
-    doc = {"settings": settings, "split": data["split"], "summary": summary,
+    doc = {"settings": settings, "split": data["split"], "summary": summary, "baselines": base,
            "per_seed": {arm: {str(s): {k: v for k, v in ev.items() if k != "per_sample"} for s, ev in seeds.items()}
                         for arm, seeds in per_seed.items()},
            "per_sample": {arm: {str(s): ev["per_sample"] for s, ev in seeds.items()}

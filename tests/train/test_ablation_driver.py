@@ -54,7 +54,13 @@ def test_driver_writes_a_table_of_every_arm_with_finite_figures_and_resumes_from
             assert r["success"] == float(want)
     md = (out / "ablation.md").read_text()
     table = [line for line in md.splitlines() if line.startswith("| ")]
-    assert len(table) == 1 + 4  # header + one row per arm
+    assert len(table) == 1 + 4 + 2  # header, one row per arm, the two no-model baselines
+    assert [row.split(" | ")[0] for row in table[1:5]] == [f"| {mod.ARM_LABELS[arm]}" for arm in arms]
+    for row in table[1:]:
+        figures = [c.split(" ")[0] for c in row.strip("| ").split(" | ")[1:] if c != "-"]
+        assert len(figures) >= 3 and all(math.isfinite(float(f)) for f in figures), row
+    base = doc["baselines"]
+    assert 0 <= base["nn_gripper_acc"] <= 1 and base["nn_trans_err_m"] >= 0 and base["mode_rot_err_deg"] >= 0
     assert json.loads((out / "ablation.json").read_text())["summary"] == doc["summary"]
     for run in ("scratch/finetune", "real/pretrain", "real/finetune", "generated/pretrain",
                 "generated_nopred/pretrain"):
