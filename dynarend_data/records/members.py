@@ -14,22 +14,30 @@ validates is a shard that the reader reads:
 * a pickle-type member (``.pkl``, ``.pickle``, ``.pyd``, ``.pt``, ``.pth``): records never unpickle;
 * a sample whose members are not contiguous (its key in two separate runs: WebDataset would read two samples);
 * a suffix twice in one sample, compared lowercased as WebDataset compares them (it raises "duplicate file name").
+
+The tar itself is read by one small header parser, :func:`tar_headers` (ustar names with a prefix, PAX ``path`` and
+``size`` records, GNU long names; each header's checksum checked, every member's data inside the file), used by the
+reader and validate alike: it finds each member's offset without reading its data.
 """
 
 from __future__ import annotations
 
+import os
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 from dynarend_data.records.layout import PICKLE_EXTENSIONS
 
-__all__ = ["REGULAR_TYPES", "MemberGrouper", "base_plus_ext", "member_problem"]
+__all__ = ["REGULAR_TYPES", "MemberGrouper", "base_plus_ext", "member_problem", "tar_headers", "tar_members"]
 
 #: WebDataset's key/suffix split (``webdataset.tariterators.base_plus_ext``, webdataset 1.0).
 _BASE_RE = re.compile(r"^((?:.*/|)[^.]+)[.]([^/]*)$")
 
 #: tar type flags of regular files: ``0``, NUL (old tars) and ``7`` (contiguous file).
 REGULAR_TYPES = (b"0", b"\0", b"7")
+_ZERO_BLOCK = bytes(512)
 
 
 def base_plus_ext(name: str) -> tuple[str, str] | None:
@@ -111,3 +119,83 @@ class MemberGrouper:
             problem = f"sample {key!r}: member {suffix!r} appears twice (WebDataset: duplicate file name)"
         self._suffixes.add(suffix.lower())
         return key, suffix, new, problem
+
+
+# ------------------------------------------------------------------------------------------------ tar headers
+
+
+def _octal(field: bytes, what: str) -> int:
+    """A numeric tar header field: octal text, or base-256 when the high bit of the first byte is set."""
+    if field and field[0] & 0x80:
+        return int.from_bytes(bytes([field[0] & 0x7F]) + field[1:], "big")
+    text = field.split(b"\0", 1)[0].strip()
+    try:
+        return int(text, 8) if text else 0
+    except ValueError:
+        raise ValueError(f"{what}: not an octal number: {text!r}") from None
+
+
+def _pax(data: bytes) -> dict[str, str]:
+    """Parse the records of a PAX extended header (one ``<len> <key>=<value>`` line each)."""
+    out: dict[str, str] = {}
+    pos = 0
+    while pos < len(data) and data[pos] != 0:
+        sp = data.index(b" ", pos)
+        length = int(data[pos:sp])
+        key, _, value = data[sp + 1 : pos + length - 1].partition(b"=")
+        out[key.decode("utf-8")] = value.decode("utf-8", "surrogateescape")
+        pos += length
+    return out
+
+
+def tar_members(fh: Any) -> Iterator[tuple[str, bytes, int, int]]:
+    """Yield ``(name, typeflag, data offset, size)`` of every tar member of an open file, reading headers only."""
+    fd = fh.fileno()
+    yield from tar_headers(lambda pos, n: os.pread(fd, n, pos), fh.seek(0, 2))
+
+
+def tar_headers(read: Any, file_size: int) -> Iterator[tuple[str, bytes, int, int]]:
+    """Yield ``(name, typeflag, data offset, size)`` of the tar members in ``file_size`` bytes read by ``read``.
+
+    ``read(pos, n)`` returns up to ``n`` bytes at ``pos`` (a file, or a buffer holding one sample's members).
+    Handles ustar names with a prefix, PAX extended headers (``path``, ``size``) and GNU long names; checks each
+    header's checksum and that every member's data lies inside the file.
+    """
+    pos = 0
+    long_name: str | None = None
+    pax: dict[str, str] = {}
+    while True:
+        block = read(pos, 512)  # one syscall per header of a file; member data is never read here
+        if len(block) < 512 or block == _ZERO_BLOCK:
+            if 0 < len(block) < 512:
+                raise ValueError(f"truncated tar header at byte {pos}")
+            return
+        chksum = _octal(block[148:156], "checksum")
+        if chksum != sum(block) - sum(block[148:156]) + 256:
+            raise ValueError(f"bad tar header checksum at byte {pos}")
+        name_b = block[0:100].split(b"\0", 1)[0]
+        if block[257:262] == b"ustar":
+            prefix = block[345:500].split(b"\0", 1)[0]
+            if prefix:
+                name_b = prefix + b"/" + name_b
+        size = _octal(block[124:136], "size")
+        typeflag = block[156:157]
+        data_off = pos + 512
+        if data_off + size > file_size:
+            raise ValueError(f"member at byte {pos}: its {size} bytes run past the end of the {file_size}-byte file")
+        pos = data_off + size + (-size) % 512
+        if typeflag in (b"x", b"g", b"L", b"K"):
+            data = read(data_off, size)
+            if typeflag == b"x":
+                pax = _pax(data)
+            elif typeflag == b"L":
+                long_name = data.split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
+            continue  # global headers and GNU long link names are not needed
+        name = pax.get("path") or long_name or name_b.decode("utf-8", "surrogateescape")
+        if "size" in pax:
+            size = int(pax["size"])
+            pos = data_off + size + (-size) % 512
+            if data_off + size > file_size:
+                raise ValueError(f"member {name!r}: its {size} bytes run past the end of the file")
+        pax, long_name = {}, None
+        yield name, typeflag, data_off, size

@@ -49,7 +49,7 @@ from torch.utils.data import IterableDataset
 from dynarend_data.errors import FormatError, RecordsError
 from dynarend_data.formats.records import RecordsIndex, ShardEntry
 from dynarend_data.records.layout import PICKLE_EXTENSIONS, check_sample_offsets, decode_member, decode_prefix
-from dynarend_data.records.members import MemberGrouper, member_problem
+from dynarend_data.records.members import MemberGrouper, member_problem, tar_headers, tar_members
 
 __all__ = ["PICKLE_EXTENSIONS", "RecordsDataset", "decode_member", "scan_shard"]
 
@@ -73,91 +73,11 @@ class _SampleRef:
     members: tuple[_Member, ...]
 
 
-_ZERO_BLOCK = bytes(512)
-
-
 def _check_name(shard: Path, name: str, typeflag: bytes) -> None:
     """Refuse a member :func:`~dynarend_data.records.members.member_problem` finds a problem with."""
     problem = member_problem(name, typeflag)
     if problem is not None:
         raise RecordsError(f"{shard}: member {name!r}: {problem[1]}")
-
-
-def _octal(field: bytes, what: str) -> int:
-    """A numeric tar header field: octal text, or base-256 when the high bit of the first byte is set."""
-    if field and field[0] & 0x80:
-        return int.from_bytes(bytes([field[0] & 0x7F]) + field[1:], "big")
-    text = field.split(b"\0", 1)[0].strip()
-    try:
-        return int(text, 8) if text else 0
-    except ValueError:
-        raise ValueError(f"{what}: not an octal number: {text!r}") from None
-
-
-def _pax(data: bytes) -> dict[str, str]:
-    """Parse the records of a PAX extended header (one ``<len> <key>=<value>`` line each)."""
-    out: dict[str, str] = {}
-    pos = 0
-    while pos < len(data) and data[pos] != 0:
-        sp = data.index(b" ", pos)
-        length = int(data[pos:sp])
-        key, _, value = data[sp + 1 : pos + length - 1].partition(b"=")
-        out[key.decode("utf-8")] = value.decode("utf-8", "surrogateescape")
-        pos += length
-    return out
-
-
-def _tar_members(fh: Any, path: Path) -> Iterator[tuple[str, bytes, int, int]]:
-    """Yield ``(name, typeflag, data offset, size)`` of every tar member of an open file, reading headers only."""
-    fd = fh.fileno()
-    yield from _tar_headers(lambda pos, n: os.pread(fd, n, pos), fh.seek(0, 2))
-
-
-def _tar_headers(read: Any, file_size: int) -> Iterator[tuple[str, bytes, int, int]]:
-    """Yield ``(name, typeflag, data offset, size)`` of the tar members in ``file_size`` bytes read by ``read``.
-
-    ``read(pos, n)`` returns up to ``n`` bytes at ``pos`` (a file, or a buffer holding one sample's members).
-    Handles ustar names with a prefix, PAX extended headers (``path``, ``size``) and GNU long names; checks each
-    header's checksum and that every member's data lies inside the file.
-    """
-    pos = 0
-    long_name: str | None = None
-    pax: dict[str, str] = {}
-    while True:
-        block = read(pos, 512)  # one syscall per header of a file; member data is never read here
-        if len(block) < 512 or block == _ZERO_BLOCK:
-            if 0 < len(block) < 512:
-                raise ValueError(f"truncated tar header at byte {pos}")
-            return
-        chksum = _octal(block[148:156], "checksum")
-        if chksum != sum(block) - sum(block[148:156]) + 256:
-            raise ValueError(f"bad tar header checksum at byte {pos}")
-        name_b = block[0:100].split(b"\0", 1)[0]
-        if block[257:262] == b"ustar":
-            prefix = block[345:500].split(b"\0", 1)[0]
-            if prefix:
-                name_b = prefix + b"/" + name_b
-        size = _octal(block[124:136], "size")
-        typeflag = block[156:157]
-        data_off = pos + 512
-        if data_off + size > file_size:
-            raise ValueError(f"member at byte {pos}: its {size} bytes run past the end of the {file_size}-byte file")
-        pos = data_off + size + (-size) % 512
-        if typeflag in (b"x", b"g", b"L", b"K"):
-            data = read(data_off, size)
-            if typeflag == b"x":
-                pax = _pax(data)
-            elif typeflag == b"L":
-                long_name = data.split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
-            continue  # global headers and GNU long link names are not needed
-        name = pax.get("path") or long_name or name_b.decode("utf-8", "surrogateescape")
-        if "size" in pax:
-            size = int(pax["size"])
-            pos = data_off + size + (-size) % 512
-            if data_off + size > file_size:
-                raise ValueError(f"member {name!r}: its {size} bytes run past the end of the file")
-        pax, long_name = {}, None
-        yield name, typeflag, data_off, size
 
 
 def scan_shard(path: Path) -> list[_SampleRef]:
@@ -178,7 +98,7 @@ def scan_shard(path: Path) -> list[_SampleRef]:
     members: list[_Member] = []
     try:
         with open(path, "rb") as fh:
-            for name, typeflag, offset, size in _tar_members(fh, path):
+            for name, typeflag, offset, size in tar_members(fh):
                 _check_name(path, name, typeflag)
                 prefix, suffix, new, problem = grouper.add(name)
                 if problem is not None:
@@ -411,7 +331,7 @@ class RecordsDataset(IterableDataset):
         members: list[_Member] = []
         grouper = MemberGrouper()
         try:
-            for name, typeflag, offset, size in _tar_headers(lambda p, n: bytes(region[p : p + n]), len(region)):
+            for name, typeflag, offset, size in tar_headers(lambda p, n: bytes(region[p : p + n]), len(region)):
                 _check_name(path, name, typeflag)
                 pre, suffix, _, problem = grouper.add(name)
                 if prefix not in (None, pre):

@@ -13,7 +13,6 @@ The thresholds are fields of :class:`~dynarend_data.validate.config.ValidateConf
 from __future__ import annotations
 
 import re
-import tarfile
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -84,30 +83,35 @@ class _Sample:
 
 
 def _iter_samples(path: Path, report: ValidationReport) -> Iterator[_Sample]:
-    """Yield a shard's samples in order, recording member problems; stops (with an error) at a corrupt tar."""
-    from dynarend_data.records.members import MemberGrouper, member_problem
+    """Yield a shard's samples in order, recording member problems; stops (with an error) at a corrupt tar.
+
+    The tar is parsed by the reader's own header parser and member rules (:mod:`dynarend_data.records.members`), so
+    what validate accepts is what :class:`~dynarend_data.records.reader.RecordsDataset` reads.
+    """
+    import os
+
+    from dynarend_data.records.members import MemberGrouper, member_problem, tar_members
 
     where = path
     current: _Sample | None = None
     grouper = MemberGrouper()
     samples = 0
     try:
-        with tarfile.open(path, mode="r|") as tar:
-            for info in tar:
-                problem = member_problem(info.name, info.type)
-                if problem is not None:  # what the reader refuses (records.members): an error, and skipped here
-                    report.error("members", where, f"member {info.name!r}: {problem[1]}")
+        with open(path, "rb") as fh:
+            for name, typeflag, offset, size in tar_members(fh):
+                problem = member_problem(name, typeflag)
+                if problem is not None:  # what the reader refuses: an error, and skipped here
+                    report.error("members", where, f"member {name!r}: {problem[1]}")
                     continue
-                if not _SAFE_NAME.match(info.name):
-                    report.warning("members", where, f"member {info.name!r}: characters outside "
+                if not _SAFE_NAME.match(name):
+                    report.warning("members", where, f"member {name!r}: characters outside "
                                    "[A-Za-z0-9_.%-/] (some tools mangle them)")
-                prefix, suffix, new, grouping = grouper.add(info.name)
+                prefix, suffix, new, grouping = grouper.add(name)
                 if grouping is not None:
                     report.error("members", where, grouping)
-                fh = tar.extractfile(info)
-                data = fh.read() if fh is not None else b""
-                if len(data) != info.size:
-                    raise tarfile.ReadError(f"member {info.name!r} ends early ({len(data)} of {info.size} bytes)")
+                data = os.pread(fh.fileno(), size, offset)
+                if len(data) != size:
+                    raise ValueError(f"member {name!r} ends early ({len(data)} of {size} bytes)")
                 if new:
                     if current is not None:
                         yield current
@@ -115,7 +119,7 @@ def _iter_samples(path: Path, report: ValidationReport) -> Iterator[_Sample]:
                     current = _Sample(prefix)
                 assert current is not None
                 current.members[suffix] = data
-    except (tarfile.TarError, EOFError, OSError, ValueError) as err:
+    except (OSError, ValueError, UnicodeDecodeError) as err:
         complete = samples - (1 if current is not None else 0)
         report.error("shards", where, f"cannot read the tar after {complete} complete sample(s): "
                      f"{type(err).__name__}: {err}")

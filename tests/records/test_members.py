@@ -72,3 +72,20 @@ def test_reader_and_validate_agree(case, tar_records, tmp_path):
         assert refused is not None and expected in refused
         assert len(errors) == 1 and expected in errors[0]
         assert errors[0] in refused  # one message: "<shard>: <what validate says>"
+
+
+def test_a_bad_header_checksum_fails_both(tar_records, tmp_path):
+    """One tar header parser: a header whose checksum is off stops the reader and validate alike."""
+    root = tar_records(tmp_path / "r", [("ep__000000.x.npy", b"1"), ("ep__000001.x.npy", b"2")])
+    shard = root / "shard-000000.tar"
+    data = bytearray(shard.read_bytes())
+    second = data.index(b"ep__000001.x.npy", 1024)  # the second member's (PAX-less ustar) header
+    second -= second % 512
+    data[second + 10] ^= 0x01  # one name byte: the checksum no longer matches
+    shard.write_bytes(bytes(data))
+    with pytest.raises(RecordsError, match="bad tar header checksum at byte 1024"):
+        scan_shard(shard)
+    report = validate(root)  # the sample before the bad header is not counted complete (its end is unknown)
+    errors = [i.message for i in report.findings if i.severity == "error" and i.check == "shards"]
+    assert any("cannot read the tar after 0 complete sample(s)" in e and "bad tar header checksum at byte 1024" in e
+               for e in errors)

@@ -164,7 +164,7 @@ def test_count_and_hash_mismatches_are_reported(built_records, tmp_path):
 
 @pytest.mark.parametrize("fmt", [tarfile.PAX_FORMAT, tarfile.GNU_FORMAT, tarfile.USTAR_FORMAT])
 def test_the_header_parser_agrees_with_tarfile(tmp_path, fmt):
-    from dynarend_data.records.reader import _tar_members
+    from dynarend_data.records.members import tar_members
 
     long = "d" * 90 + "/" + "e" * 120 if fmt != tarfile.USTAR_FORMAT else "d" * 90 + "/short"
     names = ["a__000000.meta.json", "a__000000.x.npy", f"{long}__000001.x.npy", "ünï__000002.x.npy"]
@@ -180,7 +180,7 @@ def test_the_header_parser_agrees_with_tarfile(tmp_path, fmt):
     with tarfile.open(path) as tf:
         want = [(m.name, m.offset_data, m.size) for m in tf.getmembers()]
     with open(path, "rb") as fh:
-        got = [(n, off, size) for n, _, off, size in _tar_members(fh, path)]
+        got = [(n, off, size) for n, _, off, size in tar_members(fh)]
     assert got == want and [g[0] for g in got] == names
     refs = scan_shard(path)
     assert [r.prefix for r in refs] == ["a__000000", f"{long}__000001", *(["ünï__000002"] if len(names) == 4 else [])]
