@@ -2,7 +2,7 @@
 
 Input: one synthetic episode (seed 3, 320x240, 3 s, 2 fixed cameras + wrist at 10 Hz) through synth, ingest and
 keyframe, built once. Ours: ``run_augment`` (``--trajectories`` x ``--frames`` views of 256x256 per keyframe,
-generator none) with each ``splat_method``, rerun with ``overwrite`` (fusion, radii if any, rendering and PNG writing
+generator none) with each ``splat_method``, rerun with ``overwrite`` (fusion, radii, rendering and PNG writing
 on the writer thread: the whole stage). Peer: open3d's ``project_to_rgbd_image`` of each keyframe's written
 ``cloud.ply`` into the same poses (read from ``poses.json``), tensors built outside the timing: the bare z-buffer
 projection, with no fusion, no hole filling and no writing. Rounds are interleaved; medians and the median of the

@@ -3,8 +3,8 @@
 Peer: ``open3d.t.geometry.PointCloud.project_to_rgbd_image`` (positions + colours; intrinsics and the extrinsic
 camera-from-world ``inv(T_base_cam)`` as tensors), once per pose. Ours: ``render_points`` batched over the 25 poses,
 on the same inputs in the same run, as a pure z-buffer (``splat_radius=0``, the same task as open3d's) and with
-footprint splats (per-point radii computed once, as the augment stage can, and their cost printed apart), and with
-the pull-push hole filling (``method="pullpush"``, no radii). Output
+footprint splats (per-point radii computed once, as the augment stage does, and their cost printed apart), and with
+the pull-push hole filling (``method="pullpush"``, the same radii). Output
 check: where both render, the fraction of pixels whose depths agree within 1 mm, and both renders' pixel counts.
 On a shared CPU, torch's multi-threaded ops stall when another process holds a core (each op waits for its
 threads); ``--threads 1`` shows the single-thread figure, steadier under contention.
@@ -93,7 +93,9 @@ def main() -> None:
         "peer": peer,
         "zbuf": lambda: render_points(points, colors, K, poses, splat_radius=0.0, device=args.device),
         "splat": lambda: render_points(points, colors, K, poses, splat_radius=radii, device=args.device),
-        "pullpush": lambda: render_points(points, colors, K, poses, device=args.device, method="pullpush"),
+        "pullpush": lambda: render_points(
+            points, colors, K, poses, splat_radius=radii, device=args.device, method="pullpush"
+        ),
     }
     # Interleaved (peer, ours, ours-splat) rounds: on a shared machine the load drifts between blocks of runs, so
     # each round's ratio compares runs made seconds apart; the medians of times and of per-round ratios are printed.
@@ -130,9 +132,9 @@ def main() -> None:
     )
     print(
         f"ours render_points, pull-push:       {t_pp * 1e3:7.1f} ms  ({t_pp / F * 1e3:.1f} ms/pose)"
-        f"   ratio open3d/ours {r_pp:.2f}x; footprint/pull-push {r_pp_splat:.2f}x (no radii needed)"
+        f"   ratio open3d/ours {r_pp:.2f}x; footprint/pull-push {r_pp_splat:.2f}x"
     )
-    print(f"ours point_radii (once per cloud):   {t_radii * 1e3:7.1f} ms")
+    print(f"ours point_radii (once per cloud, both splats): {t_radii * 1e3:7.1f} ms")
     print(
         f"equal output (z-buffer): open3d renders {int((depth_peer > 0).sum())} px, ours {int(ours.mask.sum())} px, "
         f"both {int(both.sum())}; depth within 1 mm on {agree * 100:.3f}% of those"

@@ -13,8 +13,10 @@ rendering using image reconstruction"), made depth-aware so that it closes holes
   value only if its 4 nearest parents at level ``l`` (the bilinear ones) are all covered by that surface or by
   something nearer (outside the image counts as covered): a closing (dilation then erosion) half a coarse cell wide,
   so holes inside a surface are filled, also next to an outline, while a silhouette does not grow over what lies
-  behind it. The surface tolerance there is also at least ``PULLPUSH_RADIUS_TOL`` point radii (slanted surfaces
-  seen at a grazing angle, where the points are far apart in depth). A pixel is filled from level ``l`` only where
+  behind it. The surface tolerance of that coverage test is also at least ``PULLPUSH_RADIUS_TOL`` point radii
+  (slanted surfaces seen at a grazing angle, where the points are far apart in depth); a pixel counts as behind
+  the surface (to be replaced) beyond the plain relative tolerance only (a few radii would keep the background
+  seen through the gaps of a close-up). A pixel is filled from level ``l`` only where
   the front surface's point radius reaches that far (``2**l <= 2 r_px + 1``); the number of levels is capped by
   ``max_radius_px``. The value pushed is the bilinear interpolation of the valid parents (unless that leaves the
   parent's surface: then the parent's own).
@@ -184,7 +186,8 @@ def pullpush_fill(
     take = valid
     for level in range(levels, 0, -1):
         zv = torch.where(valid, front, 0.0)
-        zlim = front + tol(zv, level)
+        zbehind = front + tol(zv, level)  # a pixel farther than this shows what lies behind: replaced
+        zlim = zbehind
         if r_px is not None and depth_tolerance is None:  # or within SURFACE_TOLERANCE_RADII world radii
             zlim = torch.maximum(zlim, front + mean[:, 2] * zv * (PULLPUSH_RADIUS_TOL / focal_px))
         out = pyr_out[level]
@@ -203,7 +206,7 @@ def pullpush_fill(
         # gap of a pixel or two): a coarse cell holding a sliver of a nearer outline would paint over the background
         # beside it. With radii, the radius test above bounds that reach.
         replace = level == 1 or r_px is not None
-        take = ok_up & (~has | (pyr_front[level - 1] > zlim_up)) if replace else ok_up & ~has
+        take = ok_up & (~has | (pyr_front[level - 1] > _up(zbehind))) if replace else ok_up & ~has
         # bilinear push (the 9/16, 3/16, 1/16 weights of the valid parents), unless that leaves the parent's surface
         upm = _up(mean)
         wv = valid.to(mean.dtype)[:, None]

@@ -52,10 +52,10 @@ whose density varies (a close wrist camera beside far fixed ones, voxel-downsamp
 over the z-buffer, whose fill reach and surface tolerance come from the same per-point radii, then the outline trim
 and a 3 x 3 colour blend weighted by the samples' exact positions. It costs a few passes over the image pyramid
 instead of the footprints' neighbourhood loops (several times faster than the footprint splat on 300k points into 25
-poses). On the synthetic truth (tests/geometry/test_splat_pullpush.py) its PSNR equals the footprint's (34.36 dB,
-9 poses of a 30-degree trajectory) with more coverage, and a close-up from the front camera has fewer holes
-(0.0024 vs 0.0089), but a close-up from the left shoulder has 4x the footprint's (0.044 vs 0.011, along outlines
-seen at a grazing angle), so the footprint splat stays the default.
+poses). On the synthetic truth (tests/geometry/test_splat_pullpush.py) its PSNR is within 0.05 dB of the
+footprint's (34.32 vs 34.36 dB, 9 poses of a 30-degree trajectory) with more coverage, and a close-up from the front
+camera has fewer holes (0.0007 vs 0.0089), but a close-up from the left shoulder has 1.8x the footprint's (0.020 vs
+0.011, along outlines seen at a grazing angle), so the footprint splat stays the default.
 
 The mask is True exactly where the output shows a point; ``rgb`` and ``depth`` are 0 elsewhere.
 """
@@ -305,8 +305,8 @@ def render_points(
         method: pass 2 when splatting: ``"footprint"`` (default; the discs above) or ``"pullpush"``
             (:mod:`dynarend_data.geometry.pullpush`: a depth-aware pull-push pyramid over the z-buffer, several
             times faster; the radii bound its fill reach and widen its surface tolerance). Measured on the synthetic
-            truth (tests/geometry/test_splat_pullpush.py) it matches the footprint's PSNR but leaves more holes in a
-            close-up from the side, so it is not the default.
+            truth (tests/geometry/test_splat_pullpush.py) it matches the footprint's PSNR (-0.05 dB) but leaves more
+            holes in a close-up from the side, so it is not the default.
 
     Returns:
         The rendered ``rgb``, ``depth`` and ``mask``, numpy on the host.

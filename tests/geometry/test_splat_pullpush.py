@@ -28,8 +28,8 @@ def test_quality_against_truth_both_methods(scene: Scene) -> None:
     foot = _trajectory_metrics(scene, "footprint")
     pull = _trajectory_metrics(scene, "pullpush")
     print(f"\nfootprint {foot}\npullpush  {pull}")
-    # Measured 2026-12-19: footprint PSNR mean 34.36 dB (worst 33.07), pull-push 34.36 dB (worst 33.11); precision
-    # 0.998 / 0.999 (worst 0.996 / 0.994); coverage 0.922 / 0.950. Before the sample-position blend, the 4-parent
+    # Measured 2026-12-19: footprint PSNR mean 34.36 dB (worst 33.07), pull-push 34.32 dB (worst 33.04); precision
+    # 0.998 / 0.999 (worst 0.996 / 0.994); coverage 0.922 / 0.951. Before the sample-position blend, the 4-parent
     # closing and the radius tolerances: pull-push 33.85 dB, coverage 0.935.
     assert foot["mean_psnr"] >= 33.5 and foot["worst_precision"] >= 0.99
     assert pull["mean_psnr"] >= foot["mean_psnr"] - 0.3  # the bar
@@ -38,7 +38,7 @@ def test_quality_against_truth_both_methods(scene: Scene) -> None:
     assert pull["mean_coverage"] >= foot["mean_coverage"] + 0.01
 
 
-@pytest.mark.parametrize(("base", "foot_max", "pull_max"), [("front", 0.02, 0.006), ("left_shoulder", 0.02, 0.06)])
+@pytest.mark.parametrize(("base", "foot_max", "pull_max"), [("front", 0.02, 0.003), ("left_shoulder", 0.02, 0.03)])
 def test_close_up_hole_fraction_both_methods(scene: Scene, base: str, foot_max: float, pull_max: float) -> None:
     T = scene.base[base].copy()
     T[:3, 3] = scene.center + 0.5 * (T[:3, 3] - scene.center)  # half the distance: the cloud is 2x sparser
@@ -55,10 +55,10 @@ def test_close_up_hole_fraction_both_methods(scene: Scene, base: str, foot_max: 
 
     foot, pull = holes("footprint"), holes("pullpush")
     print(f"\n{base} close-up hole fraction: footprint {foot:.4f}, pullpush {pull:.4f}")
-    # Measured 2026-12-19: front 0.0089 / 0.0024, left_shoulder 0.0112 / 0.0443 (before the 4-parent closing and the
-    # radius tolerances: 0.0559 / 0.2566). Left of the shoulder camera the pull-push still leaves 4x the footprint's
-    # holes: strips along the outlines of the cylinder and the cube, seen at a grazing angle, where the closing of the
-    # coarse levels (half a cell wide) refuses to fill; the footprint closes at each disc's own reach.
+    # Measured 2026-12-19: front 0.0089 / 0.0007, left_shoulder 0.0112 / 0.0202 (before the 4-parent closing and the
+    # radius tolerances: 0.0559 / 0.2566). From the left shoulder the pull-push still leaves 1.8x the footprint's
+    # holes: the outline trim around single pixels of the surface behind (seen through the gaps of the cylinder and
+    # the cube at a grazing angle) that neither the closing nor the replace test removed.
     assert foot < foot_max and pull < pull_max
 
 
