@@ -15,7 +15,7 @@ from dynarend_data.formats.stats import DatasetStats
 
 def all_manifests() -> dict[str, type[Manifest]]:
     """Schema file stem -> manifest class, for every on-disk format."""
-    from dynarend_data.formats.pipeline import PipelineReport
+    from dynarend_data.formats.pipeline import AugmentStarted, HashCacheFile, PipelineReport
     from dynarend_data.formats.topics import TopicMap
     from dynarend_data.formats.train import TrainJob
     from dynarend_data.synthetic.ground_truth import GroundTruth
@@ -29,6 +29,8 @@ def all_manifests() -> dict[str, type[Manifest]]:
         "records_index": RecordsIndex,
         "pipeline": PipelineJob,
         "pipeline_report": PipelineReport,
+        "pipeline_augment_started": AugmentStarted,
+        "pipeline_hash_cache": HashCacheFile,
         "topic_map": TopicMap,
         "synthetic_ground_truth": GroundTruth,
         "train": TrainJob,

@@ -130,3 +130,33 @@ class PipelineReport(Manifest):
     failed: int = Field(0, ge=0, description="recordings that failed")
     errors: list[str] = Field(default_factory=list, description="errors of the job itself (e.g. merging)")
     exit_code: int
+
+
+class AugmentStarted(Manifest):
+    """``<work>/<id>/augment.started.json``: written before a pipeline task's augment stage runs, removed after.
+
+    While it exists the planner counts the stage as interrupted; when its hashes equal the stage's current config
+    and input, the rerun resumes the finished trajectories instead of starting over.
+    """
+
+    FORMAT = "dynarend.augment_started"
+    VERSION = 1
+    FILENAME = "augment.started.json"
+
+    config_hash: str = Field(description="sha256 of the augment config the interrupted run used")
+    input_hash: str = Field(description="the augment stage's input hash (dynarend_data.dataset.hashes)")
+    started_at: str = Field(description="ISO 8601 UTC")
+
+
+class HashCacheFile(Manifest):
+    """``<output>/.pipeline/hashes.json``: each recording's sha256, keyed by path, with the stat signature it had.
+
+    A cache: a missing, old or damaged file only costs a re-hash.
+    """
+
+    FORMAT = "dynarend.hash_cache"
+    VERSION = 1
+    FILENAME = "hashes.json"
+
+    hashes: dict[str, tuple[str, str]] = Field(
+        default_factory=dict, description="recording path -> (stat signature of its files, sha256 of its bytes)")

@@ -17,8 +17,8 @@ A stage after one that runs runs too. Recording hashes are cached by (path, size
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
-import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -29,13 +29,12 @@ from dynarend_data.dataset.hashes import augment_input_hash, keyframes_input_has
 from dynarend_data.dataset.layout import EPISODE_FILE, KEYFRAMES_FILE, augment_dir, episode_dir
 from dynarend_data.errors import DynarendError, PipelineError
 from dynarend_data.formats.dataset import DatasetManifest
-from dynarend_data.formats.pipeline import STAGE_NAMES
-from dynarend_data.io import atomic_write_text
+from dynarend_data.formats.pipeline import STAGE_NAMES, AugmentStarted, HashCacheFile
 from dynarend_data.pipeline.job import Job, Source, StageConfigs, expand_sources
 
 __all__ = ["AUGMENT_MARKER", "HashCache", "Plan", "Step", "TaskSpec", "plan_job"]
 
-AUGMENT_MARKER = "augment.started.json"
+AUGMENT_MARKER = AugmentStarted.FILENAME
 
 
 @dataclass(frozen=True)
@@ -131,11 +130,8 @@ class HashCache:
         self.path = path
         self.data: dict[str, list[str]] = {}
         if path is not None and path.is_file():
-            try:
-                loaded = json.loads(path.read_text(encoding="utf-8"))
-                self.data = {k: v for k, v in loaded.get("hashes", {}).items() if isinstance(v, list) and len(v) == 2}
-            except (OSError, ValueError, AttributeError):
-                self.data = {}
+            with contextlib.suppress(DynarendError):  # a cache: an old or damaged file only costs a re-hash
+                self.data = {k: list(v) for k, v in HashCacheFile.load(path).hashes.items()}
         self.dirty = False
 
     @staticmethod
@@ -164,7 +160,7 @@ class HashCache:
     def save(self) -> None:
         """Write the cache (when it changed and has a path)."""
         if self.path is not None and self.dirty:
-            atomic_write_text(self.path, json.dumps({"hashes": self.data}, indent=1, sort_keys=True) + "\n")
+            HashCacheFile(hashes={k: (v[0], v[1]) for k, v in self.data.items()}).save(self.path)
             self.dirty = False
 
 
@@ -184,10 +180,10 @@ def _augment_input_hash(episode_dir: Path) -> str:
 
 
 def _augment_marker(work: Path) -> dict[str, Any]:
+    """The interrupted augment run's hashes (``AugmentStarted``), or {} when there is no readable marker."""
     try:
-        data = json.loads((work / AUGMENT_MARKER).read_text(encoding="utf-8"))
-        return data if isinstance(data, dict) else {}
-    except (OSError, ValueError):
+        return AugmentStarted.load(work / AUGMENT_MARKER).model_dump()
+    except DynarendError:
         return {}
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
-import json
 import os
 import shutil
 import time
@@ -21,7 +20,6 @@ from typing import Any
 
 from dynarend_data.errors import DynarendError
 from dynarend_data.formats.pipeline import RecordingRun, StageRun
-from dynarend_data.io import atomic_write_text
 from dynarend_data.pipeline.plan import AUGMENT_MARKER, Step, TaskSpec
 
 __all__ = ["Event", "clean_partials", "failed_run", "run_task"]
@@ -82,10 +80,11 @@ def _augment(spec: TaskSpec, step: Step, warnings: list[str]) -> None:
             man.model_copy(update={"stages": {k: v for k, v in man.stages.items() if k != "augment"}}).save(path)
         return
     from dynarend_data.augment.stage import run_augment
+    from dynarend_data.formats.pipeline import AugmentStarted
 
-    marker = {"config_hash": config_hash(cfg), "input_hash": augment_input_hash([episode_dir(spec.dataset, spec.id)]),
-              "started_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
-    atomic_write_text(spec.work / AUGMENT_MARKER, json.dumps(marker, indent=1) + "\n")
+    AugmentStarted(config_hash=config_hash(cfg), input_hash=augment_input_hash([episode_dir(spec.dataset, spec.id)]),
+                   started_at=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+                   ).save(spec.work / AUGMENT_MARKER)
     report = run_augment(cfg, spec.dataset, overwrite=step.overwrite, log=warnings.append)
     warnings += [f"augment: {f}" for f in report.failures]
     # done: dataset.json records the stage. Until the marker is gone the planner counts the stage as interrupted

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import random
 import signal
@@ -66,6 +65,7 @@ def test_killed_forced_augment_is_redone_by_the_next_run(job_dir, reference, tmp
     import shutil
 
     from dynarend_data.formats.base import config_hash
+    from dynarend_data.formats.pipeline import AugmentStarted
     from dynarend_data.pipeline import RunOptions, load_job, run_job
     from dynarend_data.pipeline.plan import AUGMENT_MARKER, _augment_input_hash
 
@@ -79,9 +79,9 @@ def test_killed_forced_augment_is_redone_by_the_next_run(job_dir, reference, tmp
     keyframes = sorted(p for p in episode.iterdir() if p.is_dir())
     for k in keyframes[len(keyframes) // 2:]:  # the kill came half way through
         shutil.rmtree(k)
-    marker = {"config_hash": config_hash(job.configs.augment),
-              "input_hash": _augment_input_hash(ds / "episodes" / work.name), "started_at": "2026-12-19T00:00:00+00:00"}
-    (work / AUGMENT_MARKER).write_text(json.dumps(marker))
+    AugmentStarted(config_hash=config_hash(job.configs.augment),  # what the task writes before augment runs
+                   input_hash=_augment_input_hash(ds / "episodes" / work.name),
+                   started_at="2026-12-19T00:00:00+00:00").save(work / AUGMENT_MARKER)
     plan = run_job(job, RunOptions(dry_run=True, progress=False)).plan
     (task,) = [t for t in plan.tasks if t.id == work.name]
     (step,) = [s for s in task.steps if s.stage == "augment"]
