@@ -127,6 +127,22 @@ class Manifest(Frozen):
             raise FormatError(f"{path}: not valid JSON: nested too deeply") from err
         return cls.from_dict(data, source=str(path))
 
+    @classmethod
+    def load_yaml(cls: type[M], path: Path, what: str, *, empty_ok: bool = False) -> M:
+        """Read a hand-written YAML (or JSON) document: ``format`` and ``format_version`` may be left out.
+
+        Args:
+            path: the file.
+            what: what the file should be, for the error message (e.g. ``"a topic map YAML"``).
+            empty_ok: an empty file is the model's defaults (else the model's validation error).
+        """
+        data = read_yaml(path, what)
+        if data is None and empty_ok:
+            data = {}
+        if isinstance(data, dict):
+            data = {"format": cls.FORMAT, "format_version": cls.VERSION, **data}
+        return cls.from_dict(data, source=str(path))
+
     def to_json(self) -> str:
         """Serialise to indented JSON with ``format`` and ``format_version`` first."""
         body = self.model_dump(mode="json")

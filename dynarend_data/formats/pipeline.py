@@ -13,7 +13,7 @@ from typing import Any, Literal
 
 from pydantic import Field
 
-from dynarend_data.formats.base import Frozen, Manifest, read_yaml
+from dynarend_data.formats.base import Frozen, Manifest
 
 SYNTH_FORMATS = ("ros1", "ros2-sqlite", "ros2-mcap", "mcap", "rlbench")
 STAGE_NAMES = ("ingest", "keyframe", "augment", "records")
@@ -78,10 +78,7 @@ class PipelineJob(Manifest):
     @classmethod
     def load(cls, path: Path) -> PipelineJob:
         """Read a YAML (or JSON) job file; errors name the file and the field."""
-        data = read_yaml(path, "a pipeline job YAML")
-        if isinstance(data, dict):
-            data = {"format": cls.FORMAT, "format_version": cls.VERSION, **data}
-        return cls.from_dict(data, source=str(path))
+        return cls.load_yaml(path, "a pipeline job YAML")
 
 
 class StageRun(Frozen):

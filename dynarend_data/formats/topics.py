@@ -11,7 +11,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from dynarend_data.formats.base import Frozen, Manifest, read_yaml
+from dynarend_data.formats.base import Frozen, Manifest
 
 __all__ = ["CameraTopics", "RobotTopics", "TopicMap"]
 
@@ -79,10 +79,7 @@ class TopicMap(Manifest):
     @classmethod
     def load(cls, path: Path) -> TopicMap:
         """Read a topic map from YAML (or JSON); ``format``/``format_version`` may be omitted in hand-written maps."""
-        data = read_yaml(path, "a topic map YAML")
-        if isinstance(data, dict):
-            data = {"format": cls.FORMAT, "format_version": cls.VERSION, **data}
-        return cls.from_dict(data, source=str(path))
+        return cls.load_yaml(path, "a topic map YAML")
 
     def to_yaml(self) -> str:
         """The map as YAML, in the order a person reads it."""

@@ -16,7 +16,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from dynarend_data.formats.base import Manifest, read_yaml
+from dynarend_data.formats.base import Manifest
 
 __all__ = ["LossWeights", "TrainConfig", "TrainJob"]
 
@@ -137,12 +137,7 @@ class TrainJob(Manifest):
     @classmethod
     def load(cls, path: Path) -> TrainJob:
         """Read a YAML (or JSON) config; ``format`` and ``format_version`` may be left out of a hand-written one."""
-        data = read_yaml(path, "a training config YAML")
-        if data is None:
-            data = {}
-        if isinstance(data, dict):
-            data = {"format": cls.FORMAT, "format_version": cls.VERSION, **data}
-        job = cls.from_dict(data, source=str(path))
+        job = cls.load_yaml(path, "a training config YAML", empty_ok=True)
         job.model_cfg(source=str(path))
         return job
 
