@@ -4,9 +4,10 @@ Builds a 2-camera 640x480 synthetic dataset with keyframes and a fake augment fo
 512x512 views per keyframe), then:
 
 1. `build_records` end to end (RecordsConfig defaults: 256x256 views, 4 generated views, 16384 float16 points,
-   PNG image members):
+   PNG image members), with 1 and with 2 sample-building threads:
    samples/s, MB/s and bytes per sample. This includes reading the Zarr episodes, undistorting/resizing, fusing
    point clouds and reading the augment PNGs, so it is not the writer's speed.
+   1b. The codec floor: `encode_sample` (PNG encoding of the image members) over the same arrays, one thread.
 2. The writer on its own: the encoded samples of (1), repeated to --gigabytes, written by `ShardWriter`
    (tar members, sha256, 256 MB shards, fsync, rename) beside `dd if=/dev/zero of=FILE bs=1M count=N conv=fsync`
    for the same byte count on the same disk.
@@ -122,18 +123,33 @@ def main() -> None:
         print(f"dataset: 2 cameras 640x480, {args.seconds:g} s at 15 Hz, fake augment 2 x 13 views 512x512 per "
               f"keyframe ({time.perf_counter() - t0:.0f} s to make)")
 
-        # 1. end to end
+        # 1. end to end, with 1 and 2 sample-building threads (the default is 2; the bytes do not depend on it)
         cfg = RecordsConfig()
-        report = build_records(cfg, ds, tmp / "rec")
-        mb = report.total_bytes / 1e6
         print("\n1. build_records end to end (256x256, 2 cameras + 4 generated views, 16384 float16 points):")
-        sec = report.seconds
-        print(f"   {report.samples} samples, {report.shards} shard(s), {report.bytes_per_sample:,.0f} bytes per "
-              f"sample; {sec:.2f} s = {report.samples / sec:.1f} samples/s, {mb / sec:.0f} MB/s")
+        for workers in (1, 2):
+            out = tmp / ("rec" if workers == 2 else f"rec{workers}")
+            report = build_records(cfg, ds, out, workers=workers)
+            mb = report.total_bytes / 1e6
+            sec = report.seconds
+            print(f"   workers {workers}: {report.samples} samples, {report.shards} shard(s), "
+                  f"{report.bytes_per_sample:,.0f} bytes per sample; {sec:.2f} s = {report.samples / sec:.1f} "
+                  f"samples/s, {mb / sec:.0f} MB/s")
+            if workers == 1:
+                sec1 = sec
+        print(f"   workers 2 / workers 1: {sec1 / sec:.2f}x")
 
         # 2. the writer alone vs dd
         samples = [{k: v for k, v in s.items() if not k.startswith("__")}
                    for s in RecordsDataset(tmp / "rec", decode="numpy")]
+        # 1b. the codec floor: encoding the same arrays (image members: PNG), one thread, nothing else
+        t1 = time.perf_counter()
+        for i, smp in enumerate(samples):
+            encode_sample(member_prefix("floor", i), smp, rgb_codec=cfg.rgb_codec, depth_codec=cfg.depth_codec_used,
+                          quality=cfg.quality)
+        floor = len(samples) / (time.perf_counter() - t1)
+        print(f"\n1b. encode_sample alone over the {len(samples)} samples' arrays (1 thread, {cfg.rgb_codec} RGB, "
+              f"{cfg.depth_codec_used} depth/masks): {floor:.1f} samples/s, {1e3 / floor:.1f} ms per sample; "
+              f"build_records (workers 2) at {report.samples / sec / floor:.0%} of it")
         n = max(1, int(args.gigabytes * 1e9 / report.bytes_per_sample))
         # the same arrays under distinct keys (episode "rep<j>"): encoding only references the arrays
         stream = [encode_sample(member_prefix(f"rep{i // len(samples)}", i % len(samples)), samples[i % len(samples)],
