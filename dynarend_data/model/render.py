@@ -8,7 +8,8 @@ Sampling (GNFactor / pixelNeRF's hierarchy): ``coarse_samples`` stratified in ``
 inside the workspace box; jittered in training, bin centres in evaluation); then ``fine_uniform_samples`` by
 inverse-CDF of the coarse weights (``importance``: a 1e-5 floor keeps it uniform where the coarse pass saw nothing)
 or stratified again (``stratified``), and ``fine_depth_samples`` from ``N(coarse depth, depth_std)``; the fine pass
-evaluates the head on the sorted union of coarse and fine samples. Both passes are returned (losses use both).
+is the head on the sorted union of coarse and fine samples (the coarse samples' head outputs are reused, not
+evaluated again). Both passes are returned (losses use both).
 
 Compositing: ``w_i = T_i (1 - exp(-sigma_i delta_i))``, ``T_i = prod_{j<i} (1 - alpha_j)``, the last interval ending
 at ``t_far``; ``rgb = sum w c + (1 - sum w) background``, ``depth = sum w t + (1 - sum w) t_far``,
@@ -112,6 +113,25 @@ class RenderHead(nn.Module):
         sem = self.semantic(hd) if self.semantic is not None else None
         return sigma, rgb, sem
 
+    def forward_rays(self, feats: Tensor, viewdir: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+        """:meth:`forward` for samples along rays: ``feats (B, R, S, C)``, one ``viewdir (B, R, 3)`` per ray.
+
+        The same function as ``forward(feats, viewdir expanded over S)``: the RGB and semantic layers' matrices
+        are split into their feature and direction columns, and the direction term (with the bias) is computed
+        once per ray and broadcast over the samples, instead of concatenating ``S`` copies of the direction.
+        """
+        h = self.blocks(self.inp(feats))
+        sigma = F.softplus(self.density(h)).squeeze(-1)
+        w = h.shape[-1]
+        d = viewdir.to(h.dtype)
+        rgb = torch.sigmoid(F.linear(h, self.rgb.weight[:, :w]) +
+                            F.linear(d, self.rgb.weight[:, w:], self.rgb.bias).unsqueeze(-2))
+        sem = None
+        if self.semantic is not None:
+            sem = F.linear(h, self.semantic.weight[:, :w]) + \
+                F.linear(d, self.semantic.weight[:, w:], self.semantic.bias).unsqueeze(-2)
+        return sigma, rgb, sem
+
 
 def composite(sigma: Tensor, t: Tensor, t_far: Tensor, dir_norm: Tensor) -> tuple[Tensor, Tensor]:
     """NeRF weights ``(..., S)`` of sorted samples ``t (..., S)`` with densities ``sigma``; and the accumulation.
@@ -171,21 +191,48 @@ class RenderOutput:
     weights: Tensor
 
 
-def _shade(head: RenderHead, planes: tuple[Tensor, Tensor, Tensor], origins: Tensor, dirs: Tensor, t: Tensor,
-           t_far: Tensor, hit: Tensor, lo: Tensor, hi: Tensor, background: float) -> RenderOutput:
+@dataclass
+class _Samples:
+    """The render head's outputs at samples ``t (B, R, S)`` of rays: density (0 outside the box), RGB, semantic."""
+
+    t: Tensor
+    sigma: Tensor
+    rgb: Tensor
+    sem: Tensor | None
+
+
+def _evaluate(head: RenderHead, planes: tuple[Tensor, Tensor, Tensor], origins: Tensor, dirs: Tensor,
+              viewdir: Tensor, t: Tensor, hit: Tensor, lo: Tensor, hi: Tensor) -> _Samples:
     B, R, S = t.shape
     pts = origins.unsqueeze(2) + dirs.unsqueeze(2) * t.unsqueeze(-1)  # (B, R, S, 3)
     inside = ((pts >= lo) & (pts <= hi)).all(dim=-1) & hit.unsqueeze(-1)
     feats = sample_triplane(planes, normalize_points(pts, lo, hi).reshape(B, R * S, 3)).reshape(B, R, S, -1)
-    dir_norm = dirs.norm(dim=-1)
-    viewdir = (dirs / dir_norm.unsqueeze(-1).clamp_min(1e-9)).unsqueeze(2).expand(B, R, S, 3)
-    sigma, rgb, sem = head(feats, viewdir)
-    sigma = sigma.float() * inside
-    w, acc = composite(sigma, t, t_far, dir_norm)
-    rgb_px = (w.unsqueeze(-1) * rgb.float()).sum(dim=2) + (1.0 - acc).unsqueeze(-1) * background
-    depth = (w * t).sum(dim=-1) + (1.0 - acc) * t_far
-    sem_px = (w.unsqueeze(-1) * sem.float()).sum(dim=2) if sem is not None else None
-    return RenderOutput(rgb_px, depth, acc, sem_px, t, w)
+    if isinstance(head, RenderHead):
+        sigma, rgb, sem = head.forward_rays(feats, viewdir)
+    else:  # any module with RenderHead's forward(feats, viewdir)
+        sigma, rgb, sem = head(feats, viewdir.unsqueeze(2).expand(B, R, S, 3))
+    return _Samples(t, sigma.float() * inside, rgb.float(), sem.float() if sem is not None else None)
+
+
+def _merge(a: _Samples, b: _Samples) -> _Samples:
+    """The union of two sample sets of the same rays, sorted by ``t``."""
+    t, order = torch.sort(torch.cat([a.t, b.t], dim=-1), dim=-1)
+
+    def pick(x: Tensor, y: Tensor) -> Tensor:
+        xy = torch.cat([x, y], dim=2)
+        idx = order if xy.dim() == 3 else order.unsqueeze(-1).expand(*order.shape, xy.shape[-1])
+        return xy.gather(2, idx)
+
+    sem = pick(a.sem, b.sem) if a.sem is not None and b.sem is not None else None
+    return _Samples(t, pick(a.sigma, b.sigma), pick(a.rgb, b.rgb), sem)
+
+
+def _shade(s: _Samples, t_far: Tensor, dir_norm: Tensor, background: float) -> RenderOutput:
+    w, acc = composite(s.sigma, s.t, t_far, dir_norm)
+    rgb_px = (w.unsqueeze(-1) * s.rgb).sum(dim=2) + (1.0 - acc).unsqueeze(-1) * background
+    depth = (w * s.t).sum(dim=-1) + (1.0 - acc) * t_far
+    sem_px = (w.unsqueeze(-1) * s.sem).sum(dim=2) if s.sem is not None else None
+    return RenderOutput(rgb_px, depth, acc, sem_px, s.t, w)
 
 
 def render_rays(head: RenderHead, planes: tuple[Tensor, Tensor, Tensor], origins: Tensor, dirs: Tensor, lo: Tensor,
@@ -197,11 +244,14 @@ def render_rays(head: RenderHead, planes: tuple[Tensor, Tensor, Tensor], origins
     ``depth_std`` is in metres along the camera z axis (the ray parameter).
     """
     t_near, t_far, hit = ray_box(origins, dirs, lo, hi)
+    dir_norm = dirs.norm(dim=-1)
+    viewdir = dirs / dir_norm.unsqueeze(-1).clamp_min(1e-9)
     t_c = _stratified(t_near, t_far, coarse, deterministic=deterministic, generator=generator)
-    out_c = _shade(head, planes, origins, dirs, t_c, t_far, hit, lo, hi, background)
+    coarse_s = _evaluate(head, planes, origins, dirs, viewdir, t_c, hit, lo, hi)
+    out_c = _shade(coarse_s, t_far, dir_norm, background)
     if fine_uniform + fine_depth == 0:
         return out_c, None
-    extra = [t_c]
+    extra = []
     if fine_uniform:
         if fine_mode == "importance":
             extra.append(sample_pdf(t_c, out_c.weights.detach(), t_far, fine_uniform, deterministic=deterministic,
@@ -217,6 +267,7 @@ def render_rays(head: RenderHead, planes: tuple[Tensor, Tensor, Tensor], origins
         else:
             noise = torch.randn(*d.shape[:-1], fine_depth, generator=generator, device=d.device, dtype=d.dtype)
         extra.append(torch.minimum(torch.maximum(d + noise * depth_std, t_near.unsqueeze(-1)), t_far.unsqueeze(-1)))
-    t_f, _ = torch.sort(torch.cat(extra, dim=-1), dim=-1)
-    out_f = _shade(head, planes, origins, dirs, t_f, t_far, hit, lo, hi, background)
-    return out_c, out_f
+    # the fine pass is the head at the sorted union of coarse and new samples: the coarse samples' outputs are
+    # reused (the same values and, through both passes' losses, the same gradient as evaluating them again)
+    fine_s = _merge(coarse_s, _evaluate(head, planes, origins, dirs, viewdir, torch.cat(extra, dim=-1), hit, lo, hi))
+    return out_c, _shade(fine_s, t_far, dir_norm, background)

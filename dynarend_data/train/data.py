@@ -37,8 +37,8 @@ from torch.utils.data import IterableDataset
 from dynarend_data.errors import TrainError
 from dynarend_data.records.reader import RecordsDataset
 
-__all__ = ["ACTION_FIELDS", "FIELDS", "BatchStream", "PrepConfig", "collate", "prepare_sample", "se3_augmentation",
-           "view_rays"]
+__all__ = ["ACTION_FIELDS", "CACHE_BYTES", "FIELDS", "BatchStream", "PrepConfig", "SampleCache", "collate",
+           "prepare_sample", "sample_nbytes", "se3_augmentation", "view_rays"]
 
 #: Members every training sample needs (both phases).
 FIELDS = ("points", "colors", "t.rgb", "t.depth", "t.mask", "t.intrinsics", "t.t_base_cam", "k.rgb", "k.depth",
@@ -206,6 +206,40 @@ def collate(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+#: Decoded samples are kept in memory (:class:`SampleCache`) when the training set's estimate is below this.
+CACHE_BYTES = 2 << 30
+
+
+def sample_nbytes(s: dict[str, Any]) -> int:
+    """Bytes the arrays of one decoded sample hold (what caching it costs)."""
+    return sum(int(v.nbytes) for v in s.values() if isinstance(v, np.ndarray))
+
+
+class SampleCache:
+    """Decoded records samples by records index ``g``, kept across epochs (each sample is read and decoded once).
+
+    The samples are the reader's own dicts; :func:`prepare_sample` only reads them. In DataLoader workers each worker
+    process fills its own copy, which ends with the epoch: the cache pays off in the main process
+    (``num_workers = 0``, the default).
+    """
+
+    def __init__(self) -> None:
+        self.samples: dict[int, dict[str, Any]] = {}
+
+    @staticmethod
+    def fits(first: dict[str, Any], n: int, budget: int = CACHE_BYTES) -> bool:
+        """Whether ``n`` samples the size of ``first`` fit in ``budget`` bytes."""
+        return sample_nbytes(first) * n <= budget
+
+    def read(self, records: RecordsDataset, positions: np.ndarray) -> list[dict[str, Any]]:
+        """The samples at records indices ``positions``, in that order (the missing ones read and kept)."""
+        missing = [int(g) for g in positions if int(g) not in self.samples]
+        if missing:
+            for g, s in zip(missing, records.iter_positions(missing), strict=True):
+                self.samples[g] = s
+        return [self.samples[int(g)] for g in positions]
+
+
 class BatchStream(IterableDataset):
     """Collated training batches ``(epoch, batch_index, batch)`` of one epoch, from ``start_batch`` on.
 
@@ -217,12 +251,15 @@ class BatchStream(IterableDataset):
         epoch: the epoch (shuffled order and per-sample randomness).
         start_batch: first batch to yield (resume).
         rank: this process's rank. world: the world size.
+        cache: decoded samples kept across epochs (None: every sample is read and decoded each time).
     """
 
     def __init__(self, records: RecordsDataset, positions: np.ndarray, prep: PrepConfig, *, batch_size: int,
-                 epoch: int, start_batch: int = 0, rank: int = 0, world: int = 1) -> None:
+                 epoch: int, start_batch: int = 0, rank: int = 0, world: int = 1,
+                 cache: SampleCache | None = None) -> None:
         super().__init__()
         self.records = records
+        self.cache = cache
         self.allowed = np.zeros(records.total_samples, bool)
         self.allowed[positions] = True
         self.prep = prep
@@ -251,5 +288,7 @@ class BatchStream(IterableDataset):
         for b, pos in enumerate(self._batches()):
             if b < self.start_batch or (b - self.start_batch) % workers != worker:
                 continue
-            rows = [prepare_sample(s, self.prep, self.epoch) for s in self.records.iter_positions(pos)]
+            samples = self.cache.read(self.records, pos) if self.cache is not None else \
+                self.records.iter_positions(pos)
+            rows = [prepare_sample(s, self.prep, self.epoch) for s in samples]
             yield self.epoch, b, collate(rows)

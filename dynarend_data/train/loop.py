@@ -13,7 +13,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,11 +38,12 @@ from dynarend_data.train.checkpoint import (
     read_state,
     save_checkpoint,
 )
-from dynarend_data.train.data import FIELDS, BatchStream, PrepConfig
+from dynarend_data.train.data import FIELDS, BatchStream, PrepConfig, SampleCache
 from dynarend_data.train.eval import EvalResult, evaluate
 
 __all__ = ["ENCODER_FIELDS", "Language", "MetricsLog", "TrainReport", "action_positions", "build_model",
-           "compute_losses", "gripper_ce", "lr_at", "open_records", "split_positions", "split_samples", "train"]
+           "compute_losses", "gripper_ce", "lr_at", "open_records", "split_positions", "split_samples", "train",
+           "train_step"]
 
 #: Model fields that define the encoder's weights: a finetune's ``init_from`` must agree on them.
 ENCODER_FIELDS = ("workspace_min", "workspace_max", "grid", "point_hidden", "width", "heads", "recon_layers",
@@ -405,6 +406,243 @@ def _check_init(src: dict[str, Any], cfg: ModelConfig, where: Path) -> None:
                          f"'none' in this config (its encoder was trained with that input)")
 
 
+@dataclass
+class _Session:
+    """What the steps of one ``train`` call share (built by :func:`_open_session`)."""
+
+    job: TrainJob
+    records: Path
+    run: Path
+    ds: RecordsDataset
+    model: DynaRend
+    net: torch.nn.Module
+    lang: Language
+    optimizer: torch.optim.Optimizer
+    device: torch.device
+    amp: bool
+    world: int
+    rank: int
+    say: Callable[[str], None]
+    counts: dict[str, int]
+    prep: PrepConfig
+    train_pos: np.ndarray
+    eval_positions: np.ndarray
+    batches_per_epoch: int
+    start_step: int
+    epoch: int
+    batch0: int
+    cache: SampleCache | None
+    held_out: int
+
+    @property
+    def main(self) -> bool:
+        """Rank 0 (writes the run folder, logs, evaluates)."""
+        return self.rank == 0
+
+    @property
+    def ddp(self) -> bool:
+        """More than one process."""
+        return self.world > 1
+
+
+def _open_session(job: TrainJob, records: Path, run: Path, *, resume: bool, overwrite: bool, verify: bool,
+                  world: int, rank: int, local_rank: int, device: torch.device,
+                  say: Callable[[str], None]) -> _Session:
+    """Check the run folder and records, build (or restore) model and optimiser, write the run's description."""
+    import shutil
+
+    tc = job.train
+    main = rank == 0
+    ckpt_root = run / "checkpoints"
+    has_ckpt = ckpt_root.is_dir() and any(ckpt_root.glob("step_*/state.json"))
+    if resume and not has_ckpt:
+        raise TrainError(f"{run}: --resume, but the run has no checkpoint")
+    if has_ckpt and not resume:
+        if not overwrite:
+            raise TrainError(f"{run}: a run with checkpoints exists: pass --resume to continue it or "
+                             f"--overwrite to start again")
+        if main:
+            shutil.rmtree(run)
+    if world > 1:
+        torch.distributed.barrier()
+    if main:
+        note(f"opening records {records}" + (" and verifying the shard checksums" if verify else ""))
+    ds = open_records(records, verify=verify)
+    if not verify:
+        say(f"records {records}: shard checksums not verified (--no-verify)")
+    first = _first_sample(ds)
+    missing = [f for f in FIELDS if f not in first]
+    if missing:
+        raise TrainError(f"{records}: samples lack {missing} (records built with input = 'points' needed)")
+    # a resumed run keeps the proprioceptive input its checkpoints were trained with (runs saved before
+    # ``model.proprio`` existed have none)
+    from_ckpt: dict[str, Any] = {}
+    state: dict[str, Any] = {}
+    if resume:
+        ck = find_checkpoint(run)
+        state = read_state(ck)
+        from_ckpt = {"proprio": state.get("model_config", {}).get("proprio", "none")}
+    if from_ckpt.get("proprio", job.model_cfg().proprio) == "gripper" and "state.gripper_open" not in first \
+            and "action.position" in first:  # a camera-only sample's proprio is 0 (unknown)
+        raise TrainError(f"{records}: samples lack 'state.gripper_open' (model.proprio = 'gripper' needs the "
+                         f"current gripper state; rebuild the records, or set model.proprio: none)")
+    torch.manual_seed(tc.seed)
+    if main:
+        note("building the model")
+    model, lang = build_model(job, ds, device, from_ckpt)
+    cfg = model.cfg
+    counts = parameter_counts(model)
+    enc_parts = ("point_encoder", "recon", "pred", "mask_token", "plane_embed", "proprio")
+    n_enc = sum(counts.get(k, 0) for k in enc_parts)
+    say(f"model: preset {job.preset}, {counts['total']:,} parameters (encoder {n_enc:,}, render head "
+        f"{counts['render_head']:,}, action decoder {counts['action']:,})")
+    start_step, epoch, batch0 = 0, 0, 0
+    optimizer = _optimizer(model, tc.phase, tc)
+    if resume:
+        saved = TrainJob.from_dict(state.get("job", {}), source=str(ck / "state.json"))
+        if saved.model_copy(update={"train": saved.train.model_copy(update={"steps": tc.steps})}) != job:
+            raise TrainError(f"{ck / 'state.json'}: the run's config differs from this one (only steps may "
+                             f"change on --resume)")
+        load_model_weights(ck, model)
+        load_optimizer(ck, model, optimizer, state)
+        start_step = int(state["step"])
+        epoch, batch0 = int(state["data"]["epoch"]), int(state["data"]["batch"])
+        say(f"resumed from {ck} at step {start_step}")
+    elif tc.init_from:
+        ck = find_checkpoint(Path(tc.init_from))
+        src = read_state(ck)
+        _check_init(src, cfg, ck)
+        skip: tuple[str, ...] = ("action.",) if tc.phase == "finetune" and src.get("phase") == "pretrain" else ()
+        if cfg.semantic_dim != src.get("model_config", {}).get("semantic_dim", 0):
+            skip = (*skip, "render_head.semantic.")
+        left = load_model_weights(ck, model, skip_prefixes=skip, strict=False)
+        say(f"initialised from {ck} ({len(left)} tensors left at their initial values)")
+    if main:
+        run.mkdir(parents=True, exist_ok=True)
+        job.save(run / TrainJob.FILENAME)
+        atomic_write_text(run / "run.json", json.dumps({
+            "records": str(records.resolve()), "parameters": counts, "model_config": cfg.model_dump(mode="json"),
+            "language_dim": lang.dim, "world_size": world, "holdout_every": tc.holdout_every,
+            "phase": tc.phase}, indent=2) + "\n")
+    train_pos, held_pos, how = split_samples(ds.index, tc.holdout_every)
+    say(how)
+    if tc.phase == "finetune":
+        train_pos = action_positions(ds, train_pos, "training", say)
+        held_pos = action_positions(ds, held_pos, "held-out", say, required=False)
+    prep = _prep(job, cfg, cfg.semantic_dim > 0)
+    nb = BatchStream(ds, train_pos, prep, batch_size=tc.batch_size, epoch=0, world=world,
+                     rank=rank).batches_per_epoch()
+    if nb == 0:
+        raise TrainError(f"{records}: {len(train_pos)} training samples, fewer than one batch of "
+                         f"{tc.batch_size} x {world} process(es): lower train.batch_size")
+    if batch0 >= nb:
+        epoch, batch0 = epoch + 1, 0
+    net: torch.nn.Module = model
+    if tc.compile:
+        net = torch.compile(net)  # type: ignore[assignment]
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(net, device_ids=[local_rank] if device.type == "cuda"
+                                                        else None)
+    # each training sample is read and decoded once when they all fit in memory (the records of a CPU run do)
+    cache = SampleCache() if tc.num_workers == 0 and SampleCache.fits(first, len(train_pos)) else None
+    return _Session(job=job, records=records, run=run, ds=ds, model=model, net=net, lang=lang, optimizer=optimizer,
+                    device=device, amp=tc.amp == "bf16" or (tc.amp == "auto" and device.type == "cuda"),
+                    world=world, rank=rank, say=say, counts=counts, prep=prep, train_pos=train_pos,
+                    eval_positions=held_pos[: tc.eval_samples] if tc.eval_samples else held_pos,
+                    batches_per_epoch=nb, start_step=start_step, epoch=epoch, batch0=batch0, cache=cache,
+                    held_out=len(held_pos))
+
+
+def _batches(s: _Session) -> Iterator[tuple[int, int, dict[str, Any]]]:
+    """``(epoch, batch_index, batch)`` from the session's data position on, epoch after epoch."""
+    tc = s.job.train
+    epoch, batch0 = s.epoch, s.batch0
+    while True:
+        stream = BatchStream(s.ds, s.train_pos, s.prep, batch_size=tc.batch_size, epoch=epoch, start_batch=batch0,
+                             world=s.world, rank=s.rank, cache=s.cache)
+        yield from torch.utils.data.DataLoader(stream, batch_size=None, num_workers=tc.num_workers)
+        epoch, batch0 = epoch + 1, 0
+
+
+def train_step(s: _Session, batch: dict[str, Any], step: int) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
+    """One optimisation step (1-based ``step``): lr, forward, losses, backward, clipping, AdamW.
+
+    Returns:
+        ``(loss, terms, grad_norm)``: the loss (a tensor: reading it syncs a GPU), its terms, the gradient norm.
+
+    Raises:
+        TrainError: the loss is not finite.
+    """
+    tc = s.job.train
+    for g in s.optimizer.param_groups:
+        g["lr"] = lr_at(step, lr=tc.lr, min_lr=tc.min_lr, warmup=tc.warmup_steps, total=tc.steps)
+    batch = _to(batch, s.device)
+    batch["lang"], batch["lang_valid"] = s.lang(batch["instruction"])
+    gen = torch.Generator(device=s.device)
+    gen.manual_seed((tc.seed * 1_000_003 + step * 7919 + s.rank) % (2**63))
+    with torch.autocast(s.device.type, dtype=torch.bfloat16, enabled=s.amp):
+        out = s.net(batch, mode=tc.phase, generator=gen)
+    loss, terms = compute_losses(s.model, out, batch, s.job, tc.phase)
+    if not torch.isfinite(loss):
+        raise TrainError(f"step {step}: the loss is {float(loss.detach())} (lower train.lr?)")
+    s.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    gnorm = torch.nn.utils.clip_grad_norm_([p for p in s.model.parameters() if p.requires_grad],
+                                           tc.grad_clip if tc.grad_clip > 0 else float("inf"))
+    s.optimizer.step()
+    return loss, terms, gnorm
+
+
+def _evaluate(s: _Session) -> EvalResult:
+    """Held-out metrics: rendering in both phases, actions in finetuning.
+
+    A finetuned encoder's planes through the head it was pretrained with show how far finetuning moved them.
+    """
+    return evaluate(s.model, s.ds, s.eval_positions, s.prep, s.lang, s.device, render=True,
+                    actions=s.job.train.phase == "finetune")
+
+
+def _checkpoint(s: _Session, step: int, epoch_next: int, batch_next: int) -> Path | None:
+    """Save step ``step`` (rank 0; every rank waits for it); the data position is where the next step starts."""
+    tc = s.job.train
+    path = None
+    if s.main:
+        path = save_checkpoint(s.run, step, s.model, s.optimizer, {
+            "phase": tc.phase, "job": s.job.model_dump(mode="json"),
+            "model_config": s.model.cfg.model_dump(mode="json"), "language_dim": s.lang.dim,
+            "data": {"epoch": epoch_next, "batch": batch_next, "samples": step * tc.batch_size * s.world}},
+            keep=tc.keep_checkpoints)
+    if s.ddp:
+        torch.distributed.barrier()
+    return path
+
+
+class _StepLog:
+    """Every ``log_every`` steps: a ``train`` line in ``metrics.jsonl`` and a progress line (samples/s since)."""
+
+    SHOWN = ("psnr_t", "psnr_k", "absrel_k", "trans_err_m", "rot_acc")
+
+    def __init__(self, s: _Session, metrics: MetricsLog) -> None:
+        self.s, self.metrics = s, metrics
+        self.t, self.samples = time.perf_counter(), 0
+        self.last: dict[str, float] = {}
+
+    def __call__(self, step: int, epoch: int, loss: torch.Tensor, terms: dict[str, float],
+                 gnorm: torch.Tensor) -> None:
+        tc = self.s.job.train
+        self.samples += tc.batch_size * self.s.world
+        if step % tc.log_every and step != tc.steps:
+            return
+        dt = time.perf_counter() - self.t
+        self.last = {"loss": float(loss.detach()), "grad_norm": float(gnorm), **terms}
+        self.metrics.write({"step": step, "epoch": epoch, "split": "train",
+                            "lr": self.s.optimizer.param_groups[0]["lr"],
+                            "samples_per_s": self.samples / max(dt, 1e-9), **self.last})
+        self.s.say(f"step {step}/{tc.steps} loss {self.last['loss']:.4f} " + " ".join(
+            f"{k} {v:.4g}" for k, v in terms.items() if k in self.SHOWN))
+        self.t, self.samples = time.perf_counter(), 0
+
+
 def train(job: TrainJob, records: Path, run: Path, *, steps: int | None = None, resume: bool = False,
           overwrite: bool = False, stop_after: int | None = None,
           log: Callable[[str], None] = print, verify: bool = True) -> TrainReport:
@@ -425,8 +663,6 @@ def train(job: TrainJob, records: Path, run: Path, *, steps: int | None = None, 
     Raises:
         TrainError: missing or unsuitable records, an incompatible checkpoint, a run folder in the way.
     """
-    import shutil
-
     t_start = time.perf_counter()
     if steps is not None:
         job = job.model_copy(update={"train": job.train.model_copy(update={"steps": int(steps)})})
@@ -436,194 +672,58 @@ def train(job: TrainJob, records: Path, run: Path, *, steps: int | None = None, 
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     device = _device(tc, local_rank)
-    ddp = world > 1
-    if ddp and not torch.distributed.is_initialized():
+    if world > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
     if device.type == "cuda":
         torch.cuda.set_device(device)
-    main = rank == 0
-    say = log if main else (lambda _m: None)
-    bar = StepProgress("training", tc.steps, enabled=None if main else False)  # step, loss, steps/s, ETA
+    say = log if rank == 0 else (lambda _m: None)
+    bar = StepProgress("training", tc.steps, enabled=None if rank == 0 else False)  # step, loss, steps/s, ETA
     try:
-        ckpt_root = run / "checkpoints"
-        has_ckpt = ckpt_root.is_dir() and any(ckpt_root.glob("step_*/state.json"))
-        if resume and not has_ckpt:
-            raise TrainError(f"{run}: --resume, but the run has no checkpoint")
-        if has_ckpt and not resume:
-            if not overwrite:
-                raise TrainError(f"{run}: a run with checkpoints exists: pass --resume to continue it or "
-                                 f"--overwrite to start again")
-            if main:
-                shutil.rmtree(run)
-        if ddp:
-            torch.distributed.barrier()
-        if main:
-            note(f"opening records {records}" + (" and verifying the shard checksums" if verify else ""))
-        ds = open_records(records, verify=verify)
-        if not verify:
-            say(f"records {records}: shard checksums not verified (--no-verify)")
-        first = _first_sample(ds)
-        missing = [f for f in FIELDS if f not in first]
-        if missing:
-            raise TrainError(f"{records}: samples lack {missing} (records built with input = 'points' needed)")
-        # a resumed run keeps the proprioceptive input its checkpoints were trained with (runs saved before
-        # ``model.proprio`` existed have none)
-        from_ckpt: dict[str, Any] = {}
-        if resume:
-            ck = find_checkpoint(run)
-            state = read_state(ck)
-            from_ckpt = {"proprio": state.get("model_config", {}).get("proprio", "none")}
-        if from_ckpt.get("proprio", job.model_cfg().proprio) == "gripper" and "state.gripper_open" not in first \
-                and "action.position" in first:  # a camera-only sample's proprio is 0 (unknown)
-            raise TrainError(f"{records}: samples lack 'state.gripper_open' (model.proprio = 'gripper' needs the "
-                             f"current gripper state; rebuild the records, or set model.proprio: none)")
-        torch.manual_seed(tc.seed)
-        if main:
-            note("building the model")
-        model, lang = build_model(job, ds, device, from_ckpt)
-        cfg = model.cfg
-        semantic = cfg.semantic_dim > 0
-        counts = parameter_counts(model)
-        enc_parts = ("point_encoder", "recon", "pred", "mask_token", "plane_embed", "proprio")
-        n_enc = sum(counts.get(k, 0) for k in enc_parts)
-        say(f"model: preset {job.preset}, {counts['total']:,} parameters (encoder {n_enc:,}, render head "
-            f"{counts['render_head']:,}, action decoder {counts['action']:,})")
-        start_step, epoch, batch0 = 0, 0, 0
-        optimizer = _optimizer(model, tc.phase, tc)
-        if resume:
-            saved = TrainJob.from_dict(state.get("job", {}), source=str(ck / "state.json"))
-            if saved.model_copy(update={"train": saved.train.model_copy(update={"steps": tc.steps})}) != job:
-                raise TrainError(f"{ck / 'state.json'}: the run's config differs from this one (only steps may "
-                                 f"change on --resume)")
-            load_model_weights(ck, model)
-            load_optimizer(ck, model, optimizer, state)
-            start_step = int(state["step"])
-            epoch, batch0 = int(state["data"]["epoch"]), int(state["data"]["batch"])
-            say(f"resumed from {ck} at step {start_step}")
-        elif tc.init_from:
-            ck = find_checkpoint(Path(tc.init_from))
-            src = read_state(ck)
-            _check_init(src, cfg, ck)
-            skip: tuple[str, ...] = ("action.",) if tc.phase == "finetune" and src.get("phase") == "pretrain" else ()
-            if cfg.semantic_dim != src.get("model_config", {}).get("semantic_dim", 0):
-                skip = (*skip, "render_head.semantic.")
-            left = load_model_weights(ck, model, skip_prefixes=skip, strict=False)
-            say(f"initialised from {ck} ({len(left)} tensors left at their initial values)")
-        if main:
-            run.mkdir(parents=True, exist_ok=True)
-            job.save(run / TrainJob.FILENAME)
-            atomic_write_text(run / "run.json", json.dumps({
-                "records": str(records.resolve()), "parameters": counts, "model_config": cfg.model_dump(mode="json"),
-                "language_dim": lang.dim, "world_size": world, "holdout_every": tc.holdout_every,
-                "phase": tc.phase}, indent=2) + "\n")
-        metrics = MetricsLog(run, enabled=main)
-        metrics.truncate_after(start_step)
-        train_pos, held_pos, how = split_samples(ds.index, tc.holdout_every)
-        say(how)
-        if tc.phase == "finetune":
-            train_pos = action_positions(ds, train_pos, "training", say)
-            held_pos = action_positions(ds, held_pos, "held-out", say, required=False)
-        prep = _prep(job, cfg, semantic)
-        probe = BatchStream(ds, train_pos, prep, batch_size=tc.batch_size, epoch=0, world=world, rank=rank)
-        nb = probe.batches_per_epoch()
-        if nb == 0:
-            raise TrainError(f"{records}: {len(train_pos)} training samples, fewer than one batch of "
-                             f"{tc.batch_size} x {world} process(es): lower train.batch_size")
-        if batch0 >= nb:
-            epoch, batch0 = epoch + 1, 0
-        net: torch.nn.Module = model
-        if tc.compile:
-            net = torch.compile(net)  # type: ignore[assignment]
-        if ddp:
-            net = torch.nn.parallel.DistributedDataParallel(net, device_ids=[local_rank] if device.type == "cuda"
-                                                            else None)
-        amp = tc.amp == "bf16" or (tc.amp == "auto" and device.type == "cuda")
-        eval_positions = held_pos[: tc.eval_samples] if tc.eval_samples else held_pos
-        model.train()
-        step = start_step
-        last: dict[str, float] = {}
-        ckpt_path: Path | None = None
-        t_log, n_log = time.perf_counter(), 0
-        say(f"training: phase {tc.phase}, steps {start_step + 1}..{tc.steps}, batch {tc.batch_size} x {world}, "
-            f"{len(train_pos)} training / {len(held_pos)} held-out samples, device {device}")
-
-        def _eval() -> EvalResult:
-            return evaluate(model, ds, eval_positions, prep, lang, device,
-                            render=tc.phase == "pretrain" or True, actions=tc.phase == "finetune")
-
-        stopping = False
-        bar.start = start_step
+        s = _open_session(job, records, run, resume=resume, overwrite=overwrite, verify=verify, world=world,
+                          rank=rank, local_rank=local_rank, device=device, say=say)
+        metrics = MetricsLog(run, enabled=s.main)
+        metrics.truncate_after(s.start_step)
+        step_log = _StepLog(s, metrics)
+        say(f"training: phase {tc.phase}, steps {s.start_step + 1}..{tc.steps}, batch {tc.batch_size} x {world}, "
+            f"{len(s.train_pos)} training / {s.held_out} held-out samples, device {device}")
+        s.model.train()
+        step, stopping, ckpt_path = s.start_step, False, None
+        bar.start = s.start_step
         bar.__enter__()
-        while step < tc.steps and not stopping:
-            stream = BatchStream(ds, train_pos, prep, batch_size=tc.batch_size, epoch=epoch, start_batch=batch0,
-                                 world=world, rank=rank)
-            loader = torch.utils.data.DataLoader(stream, batch_size=None, num_workers=tc.num_workers)
-            for _ep, b, batch in loader:
+        batches = _batches(s)
+        try:
+            for epoch, b, batch in batches if step < tc.steps else ():
                 step += 1
-                for g in optimizer.param_groups:
-                    g["lr"] = lr_at(step, lr=tc.lr, min_lr=tc.min_lr, warmup=tc.warmup_steps, total=tc.steps)
-                batch = _to(batch, device)
-                batch["lang"], batch["lang_valid"] = lang(batch["instruction"])
-                gen = torch.Generator(device=device)
-                gen.manual_seed((tc.seed * 1_000_003 + step * 7919 + rank) % (2**63))
-                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-                    out = net(batch, mode=tc.phase, generator=gen)
-                loss, terms = compute_losses(model, out, batch, job, tc.phase)
-                if not torch.isfinite(loss):
-                    raise TrainError(f"step {step}: the loss is {float(loss.detach())} (lower train.lr?)")
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                gnorm = torch.nn.utils.clip_grad_norm_(
-                    [p for p in model.parameters() if p.requires_grad],
-                    tc.grad_clip if tc.grad_clip > 0 else float("inf"))
-                optimizer.step()
-                n_log += tc.batch_size * world
-                epoch_next, batch_next = (epoch, b + 1) if b + 1 < nb else (epoch + 1, 0)
+                loss, terms, gnorm = train_step(s, batch, step)
                 if bar.enabled:  # the loss read syncs a GPU: only for a bar that shows
                     bar.update(step, loss=float(loss.detach()))
-                if step % tc.log_every == 0 or step == tc.steps:
-                    dt = time.perf_counter() - t_log
-                    last = {"loss": float(loss.detach()), "grad_norm": float(gnorm), **terms}
-                    metrics.write({"step": step, "epoch": epoch, "split": "train",
-                                   "lr": optimizer.param_groups[0]["lr"], "samples_per_s": n_log / max(dt, 1e-9),
-                                   **last})
-                    say(f"step {step}/{tc.steps} loss {float(loss.detach()):.4f} " + " ".join(
-                        f"{k} {v:.4g}" for k, v in terms.items() if k in ("psnr_t", "psnr_k", "absrel_k",
-                                                                          "trans_err_m", "rot_acc")))
-                    t_log, n_log = time.perf_counter(), 0
-                if tc.eval_every and step % tc.eval_every == 0 and step != tc.steps and main and len(eval_positions):
-                    metrics.write({"step": step, "split": "eval", **_eval().metrics})
-                stopping = stop_after is not None and step - start_step >= stop_after
+                step_log(step, epoch, loss, terms, gnorm)
+                if tc.eval_every and step % tc.eval_every == 0 and step != tc.steps and s.main \
+                        and len(s.eval_positions):
+                    metrics.write({"step": step, "split": "eval", **_evaluate(s).metrics})
+                stopping = stop_after is not None and step - s.start_step >= stop_after
                 if step % tc.checkpoint_every == 0 or step == tc.steps or stopping:
-                    if main:
-                        ckpt_path = save_checkpoint(run, step, model, optimizer, {
-                            "phase": tc.phase, "job": job.model_dump(mode="json"),
-                            "model_config": cfg.model_dump(mode="json"), "language_dim": lang.dim,
-                            "data": {"epoch": epoch_next, "batch": batch_next,
-                                     "samples": step * tc.batch_size * world}}, keep=tc.keep_checkpoints)
-                    if ddp:
-                        torch.distributed.barrier()
+                    nxt = (epoch, b + 1) if b + 1 < s.batches_per_epoch else (epoch + 1, 0)
+                    ckpt_path = _checkpoint(s, step, *nxt) or ckpt_path
                 if step >= tc.steps or stopping:
                     break
-            else:
-                epoch, batch0 = epoch + 1, 0
-                continue
-            break
+        finally:
+            batches.close()  # type: ignore[attr-defined]
         bar.__exit__()
         final_eval: dict[str, float] = {}
-        if main and len(eval_positions) and not stopping:
-            note(f"evaluating {len(eval_positions)} held-out sample(s)")
-            final_eval = _eval().metrics
+        if s.main and len(s.eval_positions) and not stopping:
+            note(f"evaluating {len(s.eval_positions)} held-out sample(s)")
+            final_eval = _evaluate(s).metrics
             metrics.write({"step": step, "split": "eval", **final_eval})
             say("eval: " + " ".join(f"{k} {v:.4g}" for k, v in final_eval.items()))
         metrics.close()
-        return TrainReport(run=run, steps=step, seconds=time.perf_counter() - t_start, final=last, eval=final_eval,
-                           parameters=counts, checkpoint=ckpt_path)
+        return TrainReport(run=run, steps=step, seconds=time.perf_counter() - t_start, final=step_log.last,
+                           eval=final_eval, parameters=s.counts, checkpoint=ckpt_path)
     except DynarendError:
         raise
     except (OSError, ValueError) as err:
         raise TrainError(f"training in {run}: {err}") from err
     finally:
         bar.__exit__()
-        if ddp and torch.distributed.is_initialized():
+        if world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
