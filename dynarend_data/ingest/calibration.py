@@ -50,9 +50,9 @@ from dynarend_data.geometry.se3 import (
 
 __all__ = [
     "ACCEPTED_LAYOUTS",
+    "CalibrationEntry",
     "CalibrationFile",
     "CalibrationKind",
-    "CameraCalibration",
     "RecordingCamera",
     "TfBuffer",
     "apply_calibration",
@@ -547,7 +547,7 @@ ACCEPTED_LAYOUTS = (
 
 
 @dataclass(frozen=True)
-class CameraCalibration:
+class CalibrationEntry:
     """What a calibration file knows about one camera (or one transform between two frames).
 
     Attributes:
@@ -594,7 +594,7 @@ class CalibrationFile:
 
     path: Path
     kind: CalibrationKind
-    cameras: dict[str, CameraCalibration]
+    cameras: dict[str, CalibrationEntry]
     eye_on_hand: bool | None = None
 
     @property
@@ -611,7 +611,7 @@ class CalibrationFile:
                     out.append(f)
         return out
 
-    def camera(self, key: str) -> CameraCalibration:
+    def camera(self, key: str) -> CalibrationEntry:
         """Find a camera by name, frame, image topic (leading ``/`` ignored) or, uniquely, file-name stem.
 
         Args:
@@ -657,7 +657,7 @@ class CalibrationFile:
         if not any(c.splits for c in self.cameras.values()):
             return self
         known = set(known_frames)
-        cameras: dict[str, CameraCalibration] = {}
+        cameras: dict[str, CalibrationEntry] = {}
         for cam in self.cameras.values():
             if cam.splits:
                 both = [s for s in cam.splits if s[0] in known and s[1] in known]
@@ -720,7 +720,7 @@ def _listing(names: Collection[str], limit: int = 40) -> str:
     return f"{items[:limit]}{more}" if items else "none"
 
 
-def _tf_conflict(tf: TfBuffer, cam: CameraCalibration, err: CalibrationError) -> str:
+def _tf_conflict(tf: TfBuffer, cam: CalibrationEntry, err: CalibrationError) -> str:
     """Explain a tf error raised while adding a calibration entry: what the recording has for that frame."""
     old = tf.parent(cam.frame)
     if old is not None and old != cam.parent_frame:
@@ -752,7 +752,7 @@ class RecordingCamera:
     frame: str
 
 
-def _match_camera(entry: CameraCalibration, cameras: Sequence[RecordingCamera], tf_frames: set[str]) -> str | None:
+def _match_camera(entry: CalibrationEntry, cameras: Sequence[RecordingCamera], tf_frames: set[str]) -> str | None:
     """The frame of the recording camera a calibration entry is about (by frame, name or image topic), or None."""
     for cam in cameras:
         if entry.frame == cam.frame:
@@ -930,7 +930,7 @@ def _is_kalibr(data: Any) -> bool:
 def _load_kalibr(path: Path, data: Mapping[str, Any]) -> CalibrationFile:
     """Parse a kalibr camchain: intrinsics per camera and ``T_cam0_camN`` from the ``T_cn_cnm1`` chain."""
     keys = sorted((k for k in data if isinstance(k, str) and _KALIBR_CAM.match(k)), key=lambda k: int(k[3:]))
-    cameras: dict[str, CameraCalibration] = {}
+    cameras: dict[str, CalibrationEntry] = {}
     ref = keys[0]
     T_ref_prev = np.eye(4)
     chain_deviation = 0.0  # camera n's pose composes the chain's transforms up to n
@@ -978,7 +978,7 @@ def _load_kalibr(path: Path, data: Mapping[str, Any]) -> CalibrationFile:
             T_ref_cam = T_ref_prev @ invert(T_cn_cnm1)  # T_cnm1_cn = inv(T_cn_cnm1)
         T_ref_prev = T_ref_cam
         topic = c.get("rostopic")
-        cameras[key] = CameraCalibration(
+        cameras[key] = CalibrationEntry(
             name=key,
             frame=key,
             intrinsics=intrinsics,
@@ -1027,7 +1027,7 @@ def _load_easy_handeye(
     if child is None:
         raise CalibrationError(f"{path}: {prefix}{child_keys[0]}: expected the camera's frame, found none")
     T = _quat_transform(path, data["transformation"], "transformation")
-    cam = CameraCalibration(name=child, frame=child, parent_frame=parent, T_parent_cam=T, field="transformation")
+    cam = CalibrationEntry(name=child, frame=child, parent_frame=parent, T_parent_cam=T, field="transformation")
     return CalibrationFile(path=path, kind="easy_handeye", cameras={child: cam}, eye_on_hand=eoh)
 
 
@@ -1116,7 +1116,7 @@ def _load_camera_info_yaml(
         lt = data["local_transform"]
         T, deviation = _transform(path, _matrix_value(lt) if _looks_like_matrix(lt) else lt, "local_transform")
         parent = parent_frame or "base_link"
-    cam = CameraCalibration(name=name, frame=frame, intrinsics=intrinsics, parent_frame=parent, T_parent_cam=T,
+    cam = CalibrationEntry(name=name, frame=frame, intrinsics=intrinsics, parent_frame=parent, T_parent_cam=T,
                             rotation_deviation=deviation, field=kkey)
     return CalibrationFile(path=path, kind="camera_info_yaml", cameras={name: cam})
 
@@ -1175,7 +1175,7 @@ def _matrix_camera(
     camera_frame: str | None,
     *,
     frames_from: str | None = None,
-) -> CameraCalibration:
+) -> CalibrationEntry:
     """Turn one matrix into a camera pose, its frames from a ``T_<parent>_<child>`` key (or file stem).
 
     Caller frames pin the split of the key; when ``camera_frame`` is the key's first frame the matrix is inverted
@@ -1197,10 +1197,10 @@ def _matrix_camera(
         splits = [(parent_frame, camera_frame)]
     where = fieldname if key is not None else (path.name if frames_from else fieldname)
     if len(splits) > 1:
-        return CameraCalibration(name=where, frame=where, T_parent_cam=T, rotation_deviation=deviation,
+        return CalibrationEntry(name=where, frame=where, T_parent_cam=T, rotation_deviation=deviation,
                                  field=where, splits=tuple(splits))
     parent, child = splits[0]
-    return CameraCalibration(name=child, frame=child, parent_frame=parent, T_parent_cam=T,
+    return CalibrationEntry(name=child, frame=child, parent_frame=parent, T_parent_cam=T,
                              rotation_deviation=deviation, field=where)
 
 
@@ -1286,14 +1286,14 @@ def _framed_entries(data: Any) -> list[tuple[str, Mapping[str, Any]]] | None:
 
 def _load_framed(path: Path, entries: list[tuple[str, Mapping[str, Any]]]) -> CalibrationFile:
     """Parse explicit transforms: ``parent`` / ``child`` (or ROS ``header.frame_id`` / ``child_frame_id``) + pose."""
-    cameras: dict[str, CameraCalibration] = {}
+    cameras: dict[str, CalibrationEntry] = {}
     for where, entry in entries:
         parent, child = _frame_of(entry, _PARENT_KEYS), _frame_of(entry, _CHILD_KEYS)
         assert parent is not None and child is not None  # _is_framed_entry
         T, deviation = _framed_transform(path, entry, where)
         if child in cameras:
             raise CalibrationError(f"{path}: {where}: a second transform for frame {child!r}")
-        cameras[child] = CameraCalibration(name=child, frame=child, parent_frame=parent, T_parent_cam=T,
+        cameras[child] = CalibrationEntry(name=child, frame=child, parent_frame=parent, T_parent_cam=T,
                                            rotation_deviation=deviation, field=where)
     return CalibrationFile(path=path, kind="matrix", cameras=cameras)
 
@@ -1313,7 +1313,7 @@ def _load_matrix_doc(
     entries = [(str(k), v) for k, v in data.items() if _looks_like_matrix(v)]
     if not entries:
         return None
-    cameras: dict[str, CameraCalibration] = {}
+    cameras: dict[str, CalibrationEntry] = {}
     for key, value in entries:
         one = len(entries) == 1
         cam = _matrix_camera(path, key, value, parent_frame, camera_frame if one else None)
@@ -1332,10 +1332,10 @@ def _load_colmap(path: Path, parent_frame: str | None) -> CalibrationFile:
 
     model = read_model(path)
     world = parent_frame or "world"
-    cameras: dict[str, CameraCalibration] = {}
+    cameras: dict[str, CalibrationEntry] = {}
     for im in model.images.values():
         cam = model.cameras.get(im.camera_id)
-        cameras[im.name] = CameraCalibration(
+        cameras[im.name] = CalibrationEntry(
             name=im.name,
             frame=im.name,
             intrinsics=cam.intrinsics if cam is not None else None,
@@ -1408,7 +1408,7 @@ def load_calibration_file(
     """Read a calibration file of any accepted layout (see :data:`ACCEPTED_LAYOUTS`), chosen by its content.
 
     Every rotation is re-orthonormalised when within ``se3.ORTHONORMAL_TOL`` (1e-3) of orthonormal, and its
-    deviation kept (:attr:`CameraCalibration.rotation_deviation`); beyond that it is an error.
+    deviation kept (:attr:`CalibrationEntry.rotation_deviation`); beyond that it is an error.
 
     Args:
         path: a ``.yaml``/``.yml``/``.json``/``.txt``/``.npy`` file, or a COLMAP model folder.
