@@ -101,7 +101,17 @@ def _near4_max(a: torch.Tensor) -> torch.Tensor:
 
 
 def _up(a: torch.Tensor) -> torch.Tensor:
-    """Nearest-neighbour 2x upsampling of the last two dimensions (one copy)."""
+    """Nearest-neighbour 2x upsampling of the last two dimensions of ``(F, h, w)`` or ``(F, C, h, w)`` ``a``.
+
+    Floats through ``interpolate`` (an exact copy, 3x faster than the expand on CPU for several channels); bools by
+    expanding (``interpolate`` has no bool kernel).
+    """
+    import torch.nn.functional as tnf
+
+    if a.is_floating_point():
+        return tnf.interpolate(a[:, None] if a.dim() == 3 else a, scale_factor=2, mode="nearest").view(
+            *a.shape[:-2], 2 * a.shape[-2], 2 * a.shape[-1]
+        )
     *lead, h, w = a.shape
     return a[..., :, None, :, None].expand(*lead, h, 2, w, 2).reshape(*lead, 2 * h, 2 * w)
 
