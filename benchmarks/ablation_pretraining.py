@@ -77,16 +77,18 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--generated-views", type=int, default=2, help="generated views per sample in records_gen")
     ap.add_argument("--trajectories", type=int, default=1, help="augment: trajectories per keyframe")
     ap.add_argument("--frames", type=int, default=3, help="augment: poses per trajectory")
-    ap.add_argument("--pretrain-steps", type=int, default=120)
-    ap.add_argument("--finetune-steps", type=int, default=120)
+    ap.add_argument("--pretrain-steps", type=int, default=60)
+    ap.add_argument("--finetune-steps", type=int, default=60)
     ap.add_argument("--batch-size", type=int, default=4)
-    ap.add_argument("--rays", type=int, default=64, help="pretraining rays per target view")
+    ap.add_argument("--rays", type=int, default=32, help="pretraining rays per target view")
     ap.add_argument("--samples", type=int, nargs=3, default=[16, 8, 8], metavar=("COARSE", "FINE", "DEPTH"),
                     help="samples per ray (half the tiny preset's, as the demo)")
     ap.add_argument("--success-trans-m", type=float, default=0.02)
     ap.add_argument("--success-rot-deg", type=float, default=10.0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: the machine is shared)")
     ap.add_argument("--quiet", action="store_true", help="only stage lines, no trainer lines")
+    ap.add_argument("--report-only", action="store_true",
+                    help="train nothing: the table of the runs already finished (a cut-off run's partial table)")
     return ap
 
 
@@ -238,8 +240,12 @@ def jobs(a: argparse.Namespace, seed: int) -> tuple[Any, Any, Any]:
     return pre, nopred, ft
 
 
-def train_cached(job: Any, records: Path, run: Path, log: Callable[[str], None]) -> dict[str, Any]:
-    """Train ``job`` into ``run`` unless ``run/ablation_done.json`` says it finished with this job; resume a cut one."""
+def train_cached(job: Any, records: Path, run: Path, log: Callable[[str], None], *,
+                 report_only: bool = False) -> dict[str, Any] | None:
+    """Train ``job`` into ``run`` unless ``run/ablation_done.json`` says it finished with this job; resume a cut one.
+
+    With ``report_only`` nothing is trained: None when the run has not finished.
+    """
     from dynarend_data.errors import TrainError
     from dynarend_data.formats.train import TrainJob
     from dynarend_data.train.loop import train
@@ -251,6 +257,8 @@ def train_cached(job: Any, records: Path, run: Path, log: Callable[[str], None])
         if doc.get("job") == want and doc.get("records") == str(records.resolve()):
             log(f"  {run.relative_to(run.parents[2])}: cached ({doc['seconds']:.0f} s when it ran)")
             return dict(doc)
+    if report_only:
+        return None
     resume = False
     if (run / "checkpoints" / "latest").is_file() and (run / TrainJob.FILENAME).is_file():
         saved = TrainJob.from_dict(json.loads((run / TrainJob.FILENAME).read_text()), source=str(run))
@@ -341,19 +349,18 @@ def summarise(per_seed: dict[str, dict[int, dict[str, Any]]]) -> dict[str, dict[
     return out
 
 
-def table(summary: dict[str, dict[str, dict[str, float]]], n_seeds: int, n_samples: int,
-          base: dict[str, float] | None = None) -> str:
+def table(summary: dict[str, dict[str, dict[str, float]]], n_samples: int, base: dict[str, float] | None = None) -> str:
     """The markdown table: mean (min-max) per metric and arm, then the no-model baselines (:func:`baselines`)."""
-    head = "| arm | " + " | ".join(label for _, label, _ in METRICS) + " |"
-    lines = [f"Held-out episodes, {n_samples} samples with an action; mean over {n_seeds} seed(s) (min-max).", "",
-             head, "|---|" + "---|" * len(METRICS)]
+    head = "| arm | seeds | " + " | ".join(label for _, label, _ in METRICS) + " |"
+    lines = [f"Held-out episodes, {n_samples} samples with an action; mean over the seeds (min-max).", "",
+             head, "|---|---|" + "---|" * len(METRICS)]
     for arm, ms in summary.items():
         cells = [f"{ms[m]['mean']:.{d}f} ({ms[m]['min']:.{d}f}-{ms[m]['max']:.{d}f})" for m, _, d in METRICS]
-        lines.append(f"| {ARM_LABELS[arm]} | " + " | ".join(cells) + " |")
+        lines.append(f"| {ARM_LABELS[arm]} | {ms['success']['n']} | " + " | ".join(cells) + " |")
     if base:
-        lines.append(f"| no model: nearest training sample by state | {base['nn_trans_err_m']:.3f} | "
+        lines.append(f"| no model: nearest training sample by state | - | {base['nn_trans_err_m']:.3f} | "
                      f"{base['nn_rot_err_deg']:.1f} | {base.get('nn_gripper_acc', float('nan')):.2f} | - |")
-        lines.append(f"| no model: mean target, most common bins and gripper | {base['mean_trans_err_m']:.3f} | "
+        lines.append(f"| no model: mean target, most common bins and gripper | - | {base['mean_trans_err_m']:.3f} | "
                      f"{base['mode_rot_err_deg']:.1f} | {base.get('mode_gripper_acc', float('nan')):.2f} | - |")
     return "\n".join(lines) + "\n"
 
@@ -384,14 +391,21 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         for arm in a.arms:
             log(f"[seed {seed}] {ARM_LABELS[arm]}")
             init = None
+            doc: dict[str, Any] | None = None
             if arm != "scratch":
                 pjob, prec = {"real": (pre, recs["records_real"]), "generated": (pre, recs["records_gen"]),
                               "generated_nopred": (nopred, recs["records_gen"])}[arm]
-                doc = train_cached(pjob, prec, runs / arm / "pretrain", quiet)
-                timings[f"seed{seed}/{arm}/pretrain"] = doc["seconds"]
+                doc = train_cached(pjob, prec, runs / arm / "pretrain", quiet, report_only=a.report_only)
+                if doc is not None:
+                    timings[f"seed{seed}/{arm}/pretrain"] = doc["seconds"]
                 init = str(runs / arm / "pretrain")
             fjob = ft.model_copy(update={"train": ft.train.model_copy(update={"init_from": init})})
-            doc = train_cached(fjob, recs["records_real"], runs / arm / "finetune", quiet)
+            if doc is not None or arm == "scratch":
+                doc = train_cached(fjob, recs["records_real"], runs / arm / "finetune", quiet,
+                                   report_only=a.report_only)
+            if doc is None:
+                log("  not finished: left out of the table (--report-only)")
+                continue
             timings[f"seed{seed}/{arm}/finetune"] = doc["seconds"]
             ev_path = runs / arm / "heldout_eval.json"
             ev = json.loads(ev_path.read_text()) if ev_path.is_file() else None
@@ -403,6 +417,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             per_seed[arm][seed] = ev
             log(f"  held out: translation {ev['trans_err_m']:.3f} m, rotation {ev['rot_err_deg']:.1f} deg, "
                 f"gripper {ev['gripper_acc']:.2f}, success {ev['success']:.2f} ({ev['samples']} samples)")
+    per_seed = {arm: seeds for arm, seeds in per_seed.items() if seeds}
+    if not per_seed:
+        raise SystemExit(f"{out}: no finished run to report (--report-only)")
     summary = summarise(per_seed)
     n_samples = next(iter(next(iter(per_seed.values())).values()))["samples"]
     base_path = out / "baselines.json"
@@ -410,7 +427,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if base is None or base.get("records_key") != st.done_key("records_real"):
         base = {**baselines(recs["records_real"]), "records_key": st.done_key("records_real")}
         base_path.write_text(json.dumps(base, indent=2) + "\n")
-    md = table(summary, len(a.seeds), n_samples, base if "nn_trans_err_m" in base else None)
+    md = table(summary, n_samples, base if "nn_trans_err_m" in base else None)
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()}
     doc = {"settings": settings, "split": data["split"], "summary": summary, "baselines": base,
            "per_seed": {arm: {str(s): {k: v for k, v in ev.items() if k != "per_sample"} for s, ev in seeds.items()}

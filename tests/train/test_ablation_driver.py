@@ -77,3 +77,7 @@ def test_driver_writes_a_table_of_every_arm_with_finite_figures_and_resumes_from
     again = mod.main(["--out", str(out), *SMALL])
     assert again["summary"] == doc["summary"]
     assert {p: p.stat().st_mtime_ns for p in cached} == before
+    # --report-only trains nothing: a seed not run yet is left out, the finished one is reported as before
+    partial = mod.main(["--out", str(out), *SMALL, "--seeds", "0", "1", "--report-only"])
+    assert partial["summary"] == doc["summary"]
+    assert not (out / "runs" / "seed1").exists()
