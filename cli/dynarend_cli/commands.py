@@ -134,6 +134,8 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"final held-out metrics of the short training run: PSNR {m.get('eval_psnr', float('nan')):.2f} dB "
               f"(constant-colour baseline {m.get('eval_psnr_constant', float('nan')):.2f} dB), depth AbsRel "
               f"{m.get('eval_depth_absrel', float('nan')):.3f}")
+    if report.headline():
+        print(report.headline())
     return 0
 
 
