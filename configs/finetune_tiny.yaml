@@ -12,7 +12,9 @@ train:
   batch_size: 4
   lr: 0.002
   warmup_steps: 20
-  augment: true                # SE(3) as the paper: 0.125 m, 45 deg about z
+  augment: true                # SE(3) as the paper: 0.125 m, 45 deg about z. It also spreads the yaw labels over
+                               # +-45 deg; `dynarend eval` decodes rotation by each axis's circular mean, which the
+                               # argmax of that broad distribution is not (docs/trainer.md, Rotation and gripper)
   log_every: 25
   eval_every: 100
   eval_samples: 8

@@ -5,8 +5,9 @@ Rendering: for each sample, target view 0 at t is rendered from ``V_now`` and vi
 over the pixels with valid depth whose point lies inside the workspace (the pixels the model is trained on): PSNR,
 the PSNR of the best constant colour (each view's mean target colour: the constant-colour baseline) and depth
 AbsRel. Actions: translation error (argmax of the summed 3D heatmap; mean and median over the samples), rotation
-(all three Euler bins right, and the geodesic error of the decoded bins) and gripper accuracy, with rotation and
-gripper decoded at the predicted position.
+(``rot_acc``: all three argmax Euler bins right; ``rot_err_deg``: the geodesic error of the rotation decoded by each
+axis's circular mean, :func:`~dynarend_data.model.action.decode_rotation_bins`; ``rot_err_argmax_deg``: that of the
+argmax bins, PerAct's decoding) and gripper accuracy, with rotation and gripper decoded at the predicted position.
 
 Diagnostics (what bounds the PSNR; rendering only), on the same pixels:
 
@@ -183,7 +184,7 @@ def evaluate(model: DynaRend, records: RecordsDataset, positions: Sequence[int] 
     npx: dict[str, int] = {"t": 0, "k": 0}
     rel_sum, rel_n = 0.0, 0
     diag = {k: 0.0 for k in ("oracle", "oracle_w", "head", "band")}
-    trans, rot_ok, rot_err, rot_err_mean, grip_ok = [], [], [], [], []
+    trans, rot_ok, rot_err, rot_err_argmax, grip_ok = [], [], [], [], []
     images: list[EvalImage] = []
     try:
         for s in records.iter_positions(np.asarray(positions, dtype=np.int64)):
@@ -221,9 +222,9 @@ def evaluate(model: DynaRend, records: RecordsDataset, positions: Sequence[int] 
                 bins = decode_rotation_bins(rl)[0]
                 rot_ok.append(float(np.all(bins == row["rot_bins"])))
                 q_true = row["action_quat"].astype(np.float64)
-                rot_err.append(float(rotation_error_deg(bins, q_true, prep.rotation_bin_deg)))
-                rot_err_mean.append(float(rotation_error_deg(decode_rotation_bins(rl, "mean")[0], q_true,
-                                                             prep.rotation_bin_deg)))
+                rot_err_argmax.append(float(rotation_error_deg(bins, q_true, prep.rotation_bin_deg)))
+                rot_err.append(float(rotation_error_deg(decode_rotation_bins(rl, "mean")[0], q_true,
+                                                        prep.rotation_bin_deg)))
                 if bool(row.get("gripper_known", True)):  # an unknown gripper (-1 in the records) is not scored
                     grip_ok.append(float(int(gl.argmax(dim=-1)[0]) == int(row["gripper"])))
     finally:
@@ -245,7 +246,7 @@ def evaluate(model: DynaRend, records: RecordsDataset, positions: Sequence[int] 
     if actions and trans:
         m |= {"trans_err_m": float(np.mean(trans)), "trans_err_median_m": float(np.median(trans)),
               "rot_acc": float(np.mean(rot_ok)),
-              "rot_err_deg": float(np.mean(rot_err)), "rot_err_mean_deg": float(np.mean(rot_err_mean))}
+              "rot_err_deg": float(np.mean(rot_err)), "rot_err_argmax_deg": float(np.mean(rot_err_argmax))}
         if grip_ok:
             m["gripper_acc"] = float(np.mean(grip_ok))
         if baseline_positions is not None and len(baseline_positions):

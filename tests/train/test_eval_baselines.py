@@ -50,7 +50,7 @@ def test_evaluate_reports_the_baselines_beside_the_model(train_records: Path, ti
     res = evaluate(model, ds, held_pos[:2], _prep(job, model.cfg, False), lang, torch.device("cpu"), render=False,
                    baseline_positions=train_pos)
     base = action_baselines(ds, train_pos, held_pos[:2], 5.0)
-    assert {"rot_err_deg", "trans_err_m", "gripper_acc"} <= set(res.metrics)
+    assert {"rot_err_deg", "rot_err_argmax_deg", "trans_err_m", "gripper_acc"} <= set(res.metrics)
     for k, v in base.items():
         assert res.metrics[k] == pytest.approx(v)
     assert res.metrics["nn_rot_err_deg"] < 1.0 and res.metrics["mode_rot_err_deg"] == pytest.approx(
