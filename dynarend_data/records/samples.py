@@ -276,6 +276,10 @@ class _EpisodeSamples:
         self.intrinsics = {c: self.reader.intrinsics(c) for c in cams}
         n = max(1, len(cams))
         self._raw = _Cache(8 * n)  # (cam, frame) -> (rgb, depth units or None) as stored
+        # keyframes apart: a keyframe's frames are read for the samples that target it, well before its own sample
+        # (which needs them again for its input cloud); targets only grow along the plan, so a few suffice
+        self._raw_keyframes = _Cache(4 * n)
+        self._keyframes = set(kf.keyframes) | set(kf.next_keyframe)
         self._real = _Cache(16 * n)  # (cam, frame) -> _View
         self._aug = _Cache(256)  # (trajectory folder, pose) -> _View
         self._aug_ops = _Cache(64)  # calibration -> _ViewOp
@@ -293,7 +297,7 @@ class _EpisodeSamples:
             has_depth = self.reader.manifest.cameras[cam].depth_key is not None
             return self.reader.rgb(cam, i), self.reader.depth_units(cam, i) if has_depth else None
 
-        return self._raw.get((cam, i), make)
+        return (self._raw_keyframes if i in self._keyframes else self._raw).get((cam, i), make)
 
     def real_view(self, cam: str, i: int) -> _View:
         """Camera ``cam`` at frame ``i``, resized and cropped (cached for a few frames)."""
