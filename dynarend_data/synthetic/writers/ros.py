@@ -242,28 +242,37 @@ def write_ros1(
     typestore = _ros1_typestore()
     try:
         with atomic_output(out, overwrite=overwrite) as staged, Writer(staged) as writer:
-            connections: dict[str, Any] = {}
-            stream = messages if messages is not None else build_messages(
-                episode, depth_encoding=depth_encoding, layout=_layout_of(episode, layout), ros2=False
+            _write_bag(
+                writer, typestore, _stream(episode, messages, depth_encoding, layout, ros2=False),
+                lambda msg: writer.add_connection(msg.topic, msg.msgtype, typestore=typestore,
+                                                  callerid="/dynarend_synth", latching=1 if msg.latched else None),
+                ros1=True,
             )
-            for msg in stream:
-                conn = connections.get(msg.topic)
-                if conn is None:
-                    conn = writer.add_connection(
-                        msg.topic,
-                        msg.msgtype,
-                        typestore=typestore,
-                        callerid="/dynarend_synth",
-                        latching=1 if msg.latched else None,
-                    )
-                    connections[msg.topic] = conn
-                obj = _to_typestore(typestore, msg.msgtype, msg.fields, ros1=True)
-                writer.write(conn, msg.log_ns, typestore.serialize_ros1(obj, msg.msgtype))
     except DynarendError:
         raise
     except Exception as err:
         raise SynthError(f"Writing ROS1 bag {out}: {err}") from err
     return out
+
+
+def _stream(episode: SyntheticEpisodeLike, messages: Iterable[RosMessage] | None, depth_encoding: str,
+            layout: str | None, *, ros2: bool) -> Iterable[RosMessage]:
+    """``messages`` when given, else the episode's own (:func:`build_messages`)."""
+    if messages is not None:
+        return messages
+    return build_messages(episode, depth_encoding=depth_encoding, layout=_layout_of(episode, layout), ros2=ros2)
+
+
+def _write_bag(writer: Any, typestore: Any, stream: Iterable[RosMessage], add_connection: Any, *, ros1: bool) -> None:
+    """Write ``stream`` through a rosbags writer: one connection per topic (``add_connection(msg)``), in order."""
+    connections: dict[str, Any] = {}
+    for msg in stream:
+        conn = connections.get(msg.topic)
+        if conn is None:
+            conn = connections[msg.topic] = add_connection(msg)
+        obj = _to_typestore(typestore, msg.msgtype, msg.fields, ros1=ros1)
+        raw = typestore.serialize_ros1(obj, msg.msgtype) if ros1 else typestore.serialize_cdr(obj, msg.msgtype)
+        writer.write(conn, msg.log_ns, raw)
 
 
 def write_ros2(
@@ -305,19 +314,12 @@ def write_ros2(
             atomic_output(out, overwrite=overwrite) as staged,
             Writer(staged, version=9, storage_plugin=plugins[storage]) as writer,
         ):
-            connections: dict[str, Any] = {}
-            stream = messages if messages is not None else build_messages(
-                episode, depth_encoding=depth_encoding, layout=_layout_of(episode, layout), ros2=True
+            _write_bag(
+                writer, typestore, _stream(episode, messages, depth_encoding, layout, ros2=True),
+                lambda msg: writer.add_connection(msg.topic, msg.msgtype, typestore=typestore,
+                                                  offered_qos_profiles=[_qos(msg.latched)]),
+                ros1=False,
             )
-            for msg in stream:
-                conn = connections.get(msg.topic)
-                if conn is None:
-                    conn = writer.add_connection(
-                        msg.topic, msg.msgtype, typestore=typestore, offered_qos_profiles=[_qos(msg.latched)]
-                    )
-                    connections[msg.topic] = conn
-                obj = _to_typestore(typestore, msg.msgtype, msg.fields, ros1=False)
-                writer.write(conn, msg.log_ns, typestore.serialize_cdr(obj, msg.msgtype))
     except DynarendError:
         raise
     except Exception as err:
