@@ -87,7 +87,7 @@ class AugmentConfig(Frozen):
     depth_args: dict[str, Any] = Field(default_factory=dict, description="keyword arguments of the depth estimator")
     teacher: str = Field("none", description="semantic feature teacher of the keyframe's real views (none: off)")
     teacher_args: dict[str, Any] = Field(default_factory=dict, description="keyword arguments of the teacher")
-    seed: int = 0
+    seed: int = Field(0, description="seed of the trajectories (base cameras, offsets) and the generators")
     on_error: Literal["raise", "skip"] = Field("raise", description="skip: record a failing keyframe and go on")
     device: str = Field("cpu", description="torch device of the splat renderer")
 

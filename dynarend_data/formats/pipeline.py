@@ -22,7 +22,7 @@ STAGE_NAMES = ("ingest", "keyframe", "augment", "records")
 class ExecutorConfig(Frozen):
     """Where the job's tasks run: a local process pool (default) or Ray."""
 
-    kind: Literal["local", "ray"] = "local"
+    kind: Literal["local", "ray"] = Field("local", description="local process pool, or Ray (one machine or a cluster)")
     workers: int | None = Field(
         None, ge=1, description="local: worker processes (default: CPU cores); ray: CPUs of a local Ray it starts"
     )

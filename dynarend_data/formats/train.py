@@ -14,24 +14,31 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
-from dynarend_data.formats.base import Manifest
+from dynarend_data.formats.base import Frozen, Manifest
 
 __all__ = ["LossWeights", "TrainConfig", "TrainJob"]
 
 
-class LossWeights(BaseModel):
+class LossWeights(Frozen):
     """Loss weights (paper defaults).
 
     ``L = recon * L_recon + pred * L_pred`` with ``L_x = rgb * MSE(rgb) + sem * MSE(semantic) + depth *
     SiLog(depth)``; finetuning ``trans * CE + rot * CE + gripper * CE``.
 
-    ``coarse`` weights the coarse rendering pass against the fine one (pixelNeRF / GNFactor sum both).
-    ``termination`` weights DS-NeRF's ray-termination loss against the target depth (0 = off: the paper's losses).
+    Attributes:
+        rgb: colour MSE in each rendering loss.
+        sem: semantic-feature MSE in each rendering loss (with a teacher's features in the records).
+        depth: SiLog depth loss in each rendering loss.
+        recon: ``L_recon``, the masked reconstruction of the current views.
+        pred: ``L_pred``, the future prediction of the next keyframe's views.
+        coarse: the coarse rendering pass against the fine one (pixelNeRF / GNFactor sum both).
+        trans: finetuning: cross-entropy of the translation heatmap.
+        rot: finetuning: cross-entropy of the three Euler-angle bins.
+        gripper: finetuning: cross-entropy of the gripper open/closed logit.
+        termination: DS-NeRF's ray-termination loss against the target depth (0 = off: the paper's losses).
     """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
 
     rgb: float = Field(1.0, ge=0)
     sem: float = Field(0.1, ge=0)
@@ -45,7 +52,7 @@ class LossWeights(BaseModel):
     termination: float = Field(0.0, ge=0)
 
 
-class TrainConfig(BaseModel):
+class TrainConfig(Frozen):
     """How a run trains: phase, schedule, optimiser, data, augmentation, logging, checkpoints.
 
     Attributes:
@@ -57,6 +64,8 @@ class TrainConfig(BaseModel):
             ``batch_size * world_size``).
         lr: peak learning rate (paper 1e-4), reached after ``warmup_steps`` of linear warm-up, then cosine decay to
             ``min_lr``.
+        min_lr: the learning rate the cosine schedule ends at.
+        warmup_steps: steps of linear warm-up from 0 to ``lr``.
         weight_decay: AdamW weight decay (not applied to biases, norms, embeddings and the mask token).
         betas: AdamW betas.
         grad_clip: gradient norm clip (0 = off).
@@ -80,8 +89,6 @@ class TrainConfig(BaseModel):
         silog_variance_focus: SiLog's lambda (0.85 as BTS / AdaBins).
         silog_scale: SiLog's scale (10 as BTS / AdaBins).
     """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
 
     phase: Literal["pretrain", "finetune"] = "pretrain"
     init_from: str | None = None

@@ -36,9 +36,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, model_validator
+from pydantic import ConfigDict, model_validator
 
 from dynarend_data.errors import DynarendError, GeometryError
+from dynarend_data.formats.base import Frozen
 from dynarend_data.geometry.cameras import CameraIntrinsics
 from dynarend_data.geometry.se3 import as_transform
 
@@ -68,7 +69,7 @@ _EXACT_FLOAT_INT = 1 << 53  # integers below this are exact in float64
 # ------------------------------------------------------------------------------------------------------ workspace
 
 
-class Workspace(BaseModel):
+class Workspace(Frozen):
     """Axis-aligned workspace bounds in the base frame, metres (inclusive).
 
     The default is the PerAct/RVT RLBench scene bounds x [-0.3, 0.7], y [-0.5, 0.5], z [0.6, 1.6]; the synthetic
@@ -83,7 +84,7 @@ class Workspace(BaseModel):
         z_max: upper z bound.
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(allow_inf_nan=False)  # over Frozen's frozen + extra="forbid"
 
     x_min: float = -0.3
     x_max: float = 0.7

@@ -35,15 +35,18 @@ class IngestConfig(Frozen):
 
     topic_map: TopicMap | None = Field(None, description="topics to read; proposed from the recording when None")
     rate_hz: float | None = Field(None, gt=0, description="resample onto a fixed rate instead of the reference")
-    tolerance_ms: float | None = Field(None, gt=0)
-    clock_offsets: Literal["report", "correct"] | None = None
-    calibration_files: tuple[str, ...] = ()
-    instruction: str | None = None
-    undistort: bool = False
+    tolerance_ms: float | None = Field(
+        None, gt=0, description="largest image stamp offset when matching streams (None: half a frame period)")
+    clock_offsets: Literal["report", "correct"] | None = Field(
+        None, description="report (None, the default) or subtract a detected constant clock offset between streams")
+    calibration_files: tuple[str, ...] = Field(
+        (), description="calibration files (kalibr camchain, easy_handeye, 4x4 matrix, COLMAP model) over the bag's")
+    instruction: str | None = Field(None, description="language instruction; overrides the recording's own")
+    undistort: bool = Field(False, description="undistort images; the stored intrinsics then have no distortion")
     markers_s: tuple[float, ...] = Field((), description="manual keyframe markers, seconds after the first frame")
     cameras: tuple[str, ...] | None = Field(None, description="RLBench: cameras to keep (default all present)")
     depth_scale: float = Field(0.001, gt=0, description="metres per uint16 depth unit on disk")
-    overwrite: bool = False
+    overwrite: bool = Field(False, description="replace an output dynarend wrote before (never a foreign one)")
 
 
 @dataclass(frozen=True)

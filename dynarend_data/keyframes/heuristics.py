@@ -86,10 +86,11 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from dynarend_data.dataset.layout import GRIPPER_UNKNOWN
 from dynarend_data.errors import KeyframeError
+from dynarend_data.formats.base import Frozen
 
 __all__ = [
     "KeyframeConfig",
@@ -116,7 +117,7 @@ Mode = Literal["heuristic", "markers", "merge"]
 Criterion = Literal["joint", "ee"]
 
 
-class KeyframeConfig(BaseModel):
+class KeyframeConfig(Frozen):
     """Options of keyframe discovery (frozen, keyword-only, touches no disk); defaults are PerAct's values.
 
     Attributes:
@@ -137,8 +138,6 @@ class KeyframeConfig(BaseModel):
         time_interval_s: a recording without any robot state (no joints, no end-effector pose) gets a keyframe
             every this many seconds (and the last frame); see the module docstring.
     """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
 
     rule: Rule = "dwell"
     mode: Mode = "heuristic"

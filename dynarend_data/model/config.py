@@ -9,12 +9,14 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
+
+from dynarend_data.formats.base import Frozen
 
 __all__ = ["PRESETS", "ModelConfig", "model_config", "workspace_from_index"]
 
 
-class ModelConfig(BaseModel):
+class ModelConfig(Frozen):
     """The DynaRend model: point encoder, triplane, E_recon / E_pred, render head, action decoder.
 
     Attributes:
@@ -54,8 +56,6 @@ class ModelConfig(BaseModel):
             gripper open state, as RVT / PerAct / GNFactor give their policies) or ``none`` (the paper's text:
             points and language only). Its projection starts at zero, so a checkpoint without it loads unchanged.
     """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
 
     workspace_min: tuple[float, float, float] = (-0.3, -0.5, 0.6)
     workspace_max: tuple[float, float, float] = (0.7, 0.5, 1.6)

@@ -6,9 +6,10 @@ import math
 import re
 from typing import TYPE_CHECKING, Any, Literal, cast
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
-from dynarend_data.geometry.workspace import WorkspaceSetting
+from dynarend_data.formats.base import Frozen
+from dynarend_data.geometry.workspace import PERACT_WORKSPACE, WorkspaceSetting
 
 if TYPE_CHECKING:
     from pathlib import Path
@@ -22,8 +23,9 @@ __all__ = ["FLOAT16_POINT_LIMIT_M", "RecordsConfig", "check_float16_workspace", 
 #: float16 spacing in [1, 2) is 2**-10 m), so below 0.85 mm as a 3D distance: float16 points are only allowed when
 #: the workspace lies inside [-2, 2] m on every axis.
 FLOAT16_POINT_LIMIT_M = 2.0
-_PERACT_MIN = (-0.3, -0.5, 0.6)
-_PERACT_MAX = (0.7, 0.5, 1.6)
+_PERACT = PERACT_WORKSPACE  # a half-given box takes the other corner from the PerAct box (one definition)
+_PERACT_MIN = (_PERACT.x_min, _PERACT.y_min, _PERACT.z_min)
+_PERACT_MAX = (_PERACT.x_max, _PERACT.y_max, _PERACT.z_max)
 
 _UNITS = {
     "": 1,
@@ -92,7 +94,7 @@ def parse_frames(value: str) -> tuple[str, int]:
     raise ValueError(f"expected 'all', 'keyframes' or 'every:K' (K >= 1), found {value!r}")
 
 
-class RecordsConfig(BaseModel):
+class RecordsConfig(Frozen):
     """What ``dynarend records`` writes: frame selection, sample contents, resolution and encodings.
 
     Attributes:
@@ -137,8 +139,6 @@ class RecordsConfig(BaseModel):
             masks, lossless) or ``"npy"``; None (the default) is ``"png"`` for uint16 depth and ``"npy"`` for float16
             depth, which has no PNG form (``"png"`` with float16 depth is refused).
     """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
 
     shard_size: int = Field(256 * 10**6, ge=1)
     frames: Literal["all", "keyframes", "every"] = "all"

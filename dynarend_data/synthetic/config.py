@@ -4,12 +4,14 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from dynarend_data.formats.base import Frozen
 
 FIXED_CAMERA_NAMES = ("front", "left_shoulder", "right_shoulder", "overhead")
 
 
-class RealismConfig(BaseModel):
+class RealismConfig(Frozen):
     """Imperfections of real recordings, all off by default (an ideal recording).
 
     Attributes:
@@ -26,8 +28,6 @@ class RealismConfig(BaseModel):
             this times 1e-2 s. Applies to the recorded joint states (``SyntheticEpisode.robot``), not to the
             ground truth (``robot_state_at``).
     """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
 
     depth_noise_std_m: float = Field(0.0, ge=0.0, le=0.1)
     depth_hole_fraction: float = Field(0.0, ge=0.0, le=0.9)
@@ -53,7 +53,7 @@ class RealismConfig(BaseModel):
         )
 
 
-class SynthConfig(BaseModel):
+class SynthConfig(Frozen):
     """A synthetic episode of one task: scene, cameras, robot script and recording rates.
 
     The base frame is the RLBench world frame (table top at z = 0.75 m, inside the PerAct/RVT workspace
@@ -82,8 +82,6 @@ class SynthConfig(BaseModel):
             :mod:`dynarend_data.synthetic.writers.librealsense`; formats ros1, ros2-mcap, ros2-sqlite).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
     seed: int = 0
     duration_s: float = Field(10.0, ge=2.0, le=600.0)
     width: int = Field(320, ge=16, le=4096)
@@ -96,7 +94,7 @@ class SynthConfig(BaseModel):
     num_distractors: int = Field(3, ge=0, le=8)
     realism: RealismConfig = RealismConfig()
     episode_id: str | None = None
-    depth_far_m: float = Field(4.0, gt=0.1)
+    depth_far_m: float = Field(4.0, gt=0.1, description="depth beyond this (m) reads 0 (no measurement), as a sensor")
     layout: Literal["pick_and_place", "stack", "push", "open_box"] = "pick_and_place"
     driver_layout: Literal[
         "dynarend", "realsense-ros", "realsense-ros-unaligned", "azure-kinect", "orbbec", "plain", "librealsense"

@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from dynarend_data.formats.base import Frozen
 from dynarend_data.geometry.pointcloud import Workspace
 
 __all__ = ["ValidateConfig"]
 
 
-class ValidateConfig(BaseModel):
+class ValidateConfig(Frozen):
     """Thresholds and limits of the checks (frozen; touches no disk).
 
     Attributes:
@@ -40,8 +41,6 @@ class ValidateConfig(BaseModel):
         coverage_warning: median mask coverage of a dataset's augment views below which it warns.
         coverage_error: median mask coverage below which it fails.
     """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
 
     rotation_tol: float = Field(1e-4, gt=0)
     quaternion_tol: float = Field(1e-3, gt=0)
