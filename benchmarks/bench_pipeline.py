@@ -87,8 +87,8 @@ def run_peer(rec: Path, out: Path, args: argparse.Namespace) -> float:
     from dynarend_data.ingest.run import IngestConfig, run_ingest
     from dynarend_data.keyframes.heuristics import KeyframeConfig
     from dynarend_data.keyframes.stage import run_keyframes
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
 
     st = stages(args)
     c0, t0 = cpu_seconds(), time.perf_counter()

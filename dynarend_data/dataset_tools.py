@@ -92,7 +92,6 @@ def _episode_fields(dataset: Path, episode: str, kf: KeyframesManifest | None) -
                                                                                          dict[str, list[str]]]:
     """The known rows of each feature of one episode, and the names of their columns."""
     from dynarend_data.dataset.episodes import EpisodeReader
-    from dynarend_data.records.writer import _target_keyframe
 
     try:
         reader = EpisodeReader(dataset / "episodes" / episode)
@@ -116,7 +115,7 @@ def _episode_fields(dataset: Path, episode: str, kf: KeyframesManifest | None) -
     rows["ee_pose"] = ee[ee_ok]
     rows["gripper_open"] = g[g_ok].astype(np.float64)
     if kf is not None and T:
-        k = np.array([_target_keyframe(kf, t) for t in range(T)], dtype=np.int64)
+        k = np.array([kf.target_of(t) for t in range(T)], dtype=np.int64)
         ok = ee_ok[k] & g_ok[k]
         rows["action"] = np.concatenate([ee[k], g[k, None].astype(np.float64)], axis=1)[ok]
     return rows, names

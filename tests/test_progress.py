@@ -49,8 +49,8 @@ def _in_terminal(args: list[str], timeout: float = 300) -> tuple[int, str]:
 
 @pytest.fixture(scope="module")
 def records(augmented_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
 
     out = tmp_path_factory.mktemp("progress") / "rec"
     build_records(RecordsConfig(resolution=32, max_points=1000, generated_views=1), augmented_dataset, out)

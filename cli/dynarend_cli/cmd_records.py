@@ -83,8 +83,8 @@ def run_records(args: argparse.Namespace) -> int:
 
     from dynarend_data.errors import ConfigError
     from dynarend_data.formats.base import describe_validation_error
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
 
     flags = {
         "shard_size": args.shard_size, "frames": args.frames, "input": args.input, "resolution": args.resolution,

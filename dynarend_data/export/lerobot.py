@@ -229,8 +229,6 @@ def _episode_columns(reader: Any, kf: Any, fps: int) -> tuple[dict[str, np.ndarr
 
     The global ``index``, ``episode_index`` and ``task_index`` are added by the caller.
     """
-    from dynarend_data.records.writer import _target_keyframe
-
     st = reader.state()
     T = reader.frame_count
     ee = st["ee_pose"]
@@ -239,7 +237,7 @@ def _episode_columns(reader: Any, kf: Any, fps: int) -> tuple[dict[str, np.ndarr
                           f"recordings can go through records, not LeRobot)")
     g = st["gripper_open"].astype(np.float32)
     g[(st["gripper_open"] != 0) & (st["gripper_open"] != 1)] = -1.0
-    k = np.array([_target_keyframe(kf, t) for t in range(T)], dtype=np.int64)
+    k = np.array([kf.target_of(t) for t in range(T)], dtype=np.int64)
     cols: dict[str, np.ndarray] = {}
     if "joint_pos" in st:
         jp = st["joint_pos"]

@@ -37,3 +37,15 @@ class KeyframesManifest(Manifest):
         if any(n not in keys for n in self.next_keyframe):
             raise ValueError("next_keyframe entries must be keyframe indices")
         return self
+
+    def target_of(self, t: int) -> int:
+        """The keyframe frame ``t``'s action targets (PerAct/RVT replay).
+
+        ``next_keyframe[t]``, or the following keyframe when ``t`` is itself one (its own pose is no target); the
+        last keyframe targets itself.
+        """
+        k = self.next_keyframe[t]
+        if k != t:
+            return k
+        later = [x for x in self.keyframes if x > t]
+        return later[0] if later else t

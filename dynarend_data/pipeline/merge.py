@@ -6,7 +6,7 @@
   cameras in order of first appearance, and per stage a record with the job's config hash and the sha256 over the
   recordings' own input hashes.
 * ``<output>/records/``: the recordings' shards, renumbered in episode-id order, and one ``index.json``
-  (:func:`~dynarend_data.records.writer.merge_records`), whose ``dataset_hash`` is that of the merged dataset.
+  (:func:`~dynarend_data.records.merge.merge_records`), whose ``dataset_hash`` is that of the merged dataset.
 
 Both are deterministic functions of the recordings' outputs, so every executor and every resumed run gives the
 same bytes; both are skipped when what they would write is already there.
@@ -121,8 +121,8 @@ def merge_dataset(job: Job, ids: Sequence[str], *, changed: bool) -> tuple[Path,
 def merge_records(job: Job, ids: Sequence[str]) -> Any:
     """Write ``<output>/records`` from the recordings' records (a RecordsReport; nothing written when up to date)."""
     from dynarend_data.errors import RecordsError
-    from dynarend_data.records.writer import dataset_hash
-    from dynarend_data.records.writer import merge_records as merge
+    from dynarend_data.records.build import dataset_hash
+    from dynarend_data.records.merge import merge_records as merge
 
     try:
         return merge([job.work / eid / "records" for eid in sorted(ids)], job.records,

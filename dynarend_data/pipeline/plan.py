@@ -9,7 +9,7 @@ of the inputs it has now (make/Snakemake-style, but by content, not by time):
 * keyframe: ``stages.keyframe`` with the config hash and the hash over the episode's ``episode.json``;
 * augment: ``stages.augment`` with the config hash and the hash of the episode's ``keyframes.json``;
 * records: ``work/<id>/records/index.json`` with the records config hash and the dataset hash
-  (:func:`~dynarend_data.records.writer.dataset_hash`) of the work dataset.
+  (:func:`~dynarend_data.records.build.dataset_hash`) of the work dataset.
 
 A stage after one that runs runs too. Recording hashes are cached by (path, size, mtime) in
 ``<output>/.pipeline/hashes.json``, as DVC does, so a rerun does not reread every recording.
@@ -274,7 +274,7 @@ def _plan_one(src: Source, job: Job, force: Sequence[str], hashes: HashCache, th
         elif "records" in force:
             add("records", "forced", exists)
         else:
-            from dynarend_data.records.writer import dataset_hash
+            from dynarend_data.records.build import dataset_hash
 
             try:
                 index: RecordsIndex | None = RecordsIndex.load(index_path) if exists else None

@@ -93,7 +93,7 @@ def _augment(spec: TaskSpec, step: Step, warnings: list[str]) -> None:
 
 
 def _records(spec: TaskSpec, step: Step, warnings: list[str]) -> None:
-    from dynarend_data.records.writer import build_records
+    from dynarend_data.records.build import build_records
 
     assert spec.configs.records is not None
     report = build_records(spec.configs.records, spec.dataset, spec.records, overwrite=step.overwrite,

@@ -57,15 +57,6 @@ class SampleSource:
     keyframe: int
 
 
-def _target_keyframe(kf: KeyframesManifest, t: int) -> int:
-    """The next keyframe of frame ``t``: the manifest's, or the following one when ``t`` is itself a keyframe."""
-    k = kf.next_keyframe[t]
-    if k != t:
-        return k
-    later = [x for x in kf.keyframes if x > t]
-    return later[0] if later else t
-
-
 def plan_samples(cfg: RecordsConfig, keyframes: dict[str, KeyframesManifest]) -> list[SampleSource]:
     """Return the samples a build writes, in order: episodes sorted by id, then frames ascending.
 
@@ -83,7 +74,7 @@ def plan_samples(cfg: RecordsConfig, keyframes: dict[str, KeyframesManifest]) ->
             frames: Sequence[int] = kf.keyframes
         else:
             frames = range(0, kf.frame_count, cfg.every)
-        plan.extend(SampleSource(ep, t, _target_keyframe(kf, t)) for t in frames)
+        plan.extend(SampleSource(ep, t, kf.target_of(t)) for t in frames)
     return plan
 
 

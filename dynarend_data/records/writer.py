@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dynarend_data.records.build import PROGRESS_FILENAME, RecordsReport, build_records, dataset_hash
 from dynarend_data.records.merge import merge_records
-from dynarend_data.records.samples import SampleSource, _target_keyframe, plan_samples
+from dynarend_data.records.samples import SampleSource, plan_samples
 from dynarend_data.records.shards import CONFIG_FILENAME, EncodedSample, ShardWriter, encode_sample, shard_name
 
 __all__ = [
@@ -19,7 +19,6 @@ __all__ = [
     "RecordsReport",
     "SampleSource",
     "ShardWriter",
-    "_target_keyframe",
     "build_records",
     "dataset_hash",
     "encode_sample",

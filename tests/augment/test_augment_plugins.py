@@ -100,8 +100,8 @@ def test_opencv_inpaint_and_rendered_fill_every_trajectory(dataset, tmp_path):
     fix = run_augment(cfg.model_copy(update={"generator_args": {"method": "ns"}}), work)
     assert fix.generated == 1 and fix.generated_cached == len(trajs) - 1
     # the records writer picks them up
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
 
     rec = build_records(RecordsConfig(resolution=32, max_points=500, generated_views=1), work, tmp_path / "rec")
     assert rec.samples > 0

@@ -176,8 +176,8 @@ def test_records_and_trainer_hold_out_the_split_episodes(dataset, tmp_path):
 
     from dynarend_data.dataset_tools import compute_stats
     from dynarend_data.formats.train import TrainJob
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
     from dynarend_data.train.config import TrainConfig
     from dynarend_data.train.loop import open_records, train
     from dynarend_data.train.run import _positions
@@ -207,8 +207,8 @@ def test_records_and_trainer_hold_out_the_split_episodes(dataset, tmp_path):
 
 def test_records_without_a_split_fall_back_with_a_warning(dataset, tmp_path):
     from dynarend_data.formats.records import RecordsIndex
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
     from dynarend_data.train.loop import split_samples
 
     ds = _copy(dataset, tmp_path / "ds")

@@ -63,7 +63,6 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def test_v3_state_action_depth_calibration_exact(rgbd: Path, exported: Path) -> None:
-    from dynarend_data.records.writer import _target_keyframe
 
     ep = list_episodes(rgbd)[0]
     reader = EpisodeReader(ep)
@@ -75,7 +74,7 @@ def test_v3_state_action_depth_calibration_exact(rgbd: Path, exported: Path) -> 
     g = st["gripper_open"].astype(np.float32)
     state = np.concatenate([st["joint_pos"], g[:, None]], axis=1).astype(np.float32)
     assert np.array_equal(np.array(data["observation.state"], dtype=np.float32), state)
-    k = [_target_keyframe(kf, t) for t in range(T)]
+    k = [kf.target_of(t) for t in range(T)]
     action = np.concatenate([st["ee_pose"][k], g[k][:, None]], axis=1).astype(np.float32)
     assert np.array_equal(np.array(data["action"], dtype=np.float32), action)
     assert k[kf.keyframes[0]] == kf.keyframes[1]  # a keyframe targets the following keyframe

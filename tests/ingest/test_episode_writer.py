@@ -255,9 +255,9 @@ def test_writer_output_runs_every_stage(synthetic_frames, tmp_path: Path, varian
     from dynarend_data.dataset.layout import GRIPPER_UNKNOWN
     from dynarend_data.keyframes.heuristics import KeyframeConfig
     from dynarend_data.keyframes.stage import run_keyframes
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
     from dynarend_data.records.reader import RecordsDataset
-    from dynarend_data.records.writer import build_records
     from dynarend_data.validate.run import validate
 
     ep, frames = synthetic_frames

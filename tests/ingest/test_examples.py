@@ -90,9 +90,9 @@ def _pipeline(ds: Path, tmp_path: Path, *, augment: bool = False) -> tuple[int, 
     """keyframe -> (augment) -> records -> validate on ``ds``: (record samples, whether records has actions)."""
     from dynarend_data.keyframes.heuristics import KeyframeConfig
     from dynarend_data.keyframes.stage import run_keyframes
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
     from dynarend_data.records.reader import RecordsDataset
-    from dynarend_data.records.writer import build_records
     from dynarend_data.validate.run import validate
 
     kf = run_keyframes(KeyframeConfig(), ds)

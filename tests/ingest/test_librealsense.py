@@ -200,9 +200,9 @@ def test_keyframe_augment_records_validate(ingested, tmp_path):
     from dynarend_data.augment.stage import AugmentConfig, run_augment
     from dynarend_data.keyframes.heuristics import KeyframeConfig
     from dynarend_data.keyframes.stage import run_keyframes
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
     from dynarend_data.records.reader import RecordsDataset
-    from dynarend_data.records.writer import build_records
     from dynarend_data.validate.run import validate
 
     ds = tmp_path / "ds"

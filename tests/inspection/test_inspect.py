@@ -145,8 +145,8 @@ def test_inspect_cli_and_bad_input(augmented_dataset: Path, tmp_path: Path, caps
 
 def test_inspect_a_training_run(augmented_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     from dynarend_data.formats.train import TrainJob
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
     from dynarend_data.train.config import TrainConfig
     from dynarend_data.train.loop import train
 

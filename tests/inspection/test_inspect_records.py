@@ -20,8 +20,8 @@ def records(augmented_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -
     import shutil
 
     from dynarend_data.augment.stage import AugmentConfig, run_augment
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
 
     tmp = tmp_path_factory.mktemp("inspect_records")
     shutil.copytree(augmented_dataset, tmp / "ds")  # the warps are there: only the generator and depth run

@@ -10,7 +10,7 @@ from pipeline_util import tree_bytes
 
 from dynarend_data.errors import RecordsError
 from dynarend_data.formats import RecordsIndex
-from dynarend_data.records.writer import merge_records
+from dynarend_data.records.merge import merge_records
 
 
 def test_merge_records_renumbers_links_and_is_idempotent(job_dir, reference, tmp_path):

@@ -157,8 +157,8 @@ def test_zarr_alone_reads_a_missing_chunk_as_a_black_frame_the_reader_refuses_it
 @pytest.fixture(scope="module")
 def records(dataset: tuple[Path, int], tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Records of the intact dataset (24x24 target views; read-only)."""
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
 
     out = tmp_path_factory.mktemp("verified_records") / "records"
     build_records(RecordsConfig(resolution=24), dataset[0], out)

@@ -20,8 +20,8 @@ def train_records(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from dynarend_data.ingest.run import IngestConfig, run_ingest
     from dynarend_data.keyframes.heuristics import KeyframeConfig
     from dynarend_data.keyframes.stage import run_keyframes
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
     from dynarend_data.synthetic.config import SynthConfig
     from dynarend_data.synthetic.run import synthesize
 

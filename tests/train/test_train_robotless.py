@@ -19,8 +19,8 @@ from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.errors import TrainError
 from dynarend_data.keyframes.heuristics import KeyframeConfig
 from dynarend_data.keyframes.stage import run_keyframes
+from dynarend_data.records.build import build_records
 from dynarend_data.records.config import RecordsConfig
-from dynarend_data.records.writer import build_records
 from dynarend_data.train.data import BatchStream, PrepConfig
 from dynarend_data.train.loop import build_model, compute_losses, open_records, train
 from dynarend_data.validate.run import validate
