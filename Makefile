@@ -87,7 +87,7 @@ lint: $(STAMP)
 	$(BIN)/mypy
 
 schemas: $(STAMP)
-	$(BIN)/python -m dynarend_data.formats.schemas --write schemas
+	$(BIN)/python -m dynarend_data.schemas --write schemas
 
 bench: $(STAMP)
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

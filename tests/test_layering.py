@@ -15,8 +15,8 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "dynarend_data"
 STAGES = ("augment", "ingest", "keyframes", "records", "train", "validate", "export", "pipeline", "inspection")
 #: Imports still to invert, each with who moves it; the test fails when one is gone (so the list only shrinks).
-#: - the records sample layout (``sample_schema``) lives in records/; its schema belongs in formats/.
-KNOWN = {("dynarend_data/formats/schemas.py", "dynarend_data.records.layout")}
+#: (empty: the schema generator, which needs the records sample layout, moved up to dynarend_data/schemas.py)
+KNOWN: set[tuple[str, str]] = set()
 STAGE_ERRORS = {"IngestError", "KeyframeError", "AugmentError", "RecordsError", "ValidationError", "TrainError",
                 "PipelineError", "ExportError"}
 

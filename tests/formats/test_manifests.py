@@ -23,7 +23,7 @@ from dynarend_data.formats import (
     all_manifests,
     config_hash,
 )
-from dynarend_data.formats.schemas import render_all
+from dynarend_data.schemas import render_all
 
 SCHEMAS = Path(__file__).resolve().parents[2] / "schemas"
 EYE = [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]

@@ -1,7 +1,10 @@
 """Generate the JSON Schemas in ``schemas/`` from the manifest models.
 
-``python -m dynarend_data.formats.schemas --write schemas`` (``make schemas``) regenerates them; a test fails when a
+``python -m dynarend_data.schemas --write schemas`` (``make schemas``) regenerates them; a test fails when a
 committed schema differs from what the models generate.
+
+It sits above ``formats/`` (which imports no stage) because one schema, the records sample's, is defined with the
+sample layout in :mod:`dynarend_data.records.layout`.
 """
 
 from __future__ import annotations
