@@ -30,6 +30,7 @@ MARKER = re.compile(r"<!--\s*docs-test:\s*(skip|synopsis)\s*(?:\((.*)\))?\s*-->"
 SHRINK: list[tuple[str, str, str, str]] = [
     ("README.md", r"^dynarend synth ", "--duration 2 --width 64 --height 48 --rate 4 --robot-rate 20",
      "default 10 s of 320x240 at 30 Hz (--realistic: 20 s of 640x480): tens of seconds each"),
+    ("README.md", r"--episodes 4 ", "--episodes 2", "4 episodes of 4 cameras through every stage below: 30 s more"),
     ("README.md", r"--episodes 20", "--episodes 2", "20 episodes of a task family: a minute"),
     ("README.md", r"^dynarend augment ", "--trajectories 1 --frames 3 --resolution 32",
      "4 trajectories x 25 poses at 256x256 per keyframe: minutes on a CPU"),

@@ -1,4 +1,4 @@
-"""Every code block of README.md and docs/*.md: ``python`` blocks run, ``dynarend ...`` shell lines parse.
+"""Every code block of README.md and docs/*.md: ``python`` blocks run, shell blocks run for real.
 
 The python blocks run in a folder where the example paths exist, built here from a small synthetic recording:
 
@@ -7,8 +7,14 @@ The python blocks run in a folder where the example paths exist, built here from
     records/      records of that dataset
 
 A block that needs names the text around it defines (a user's log, a pose) gets them from ``SETUP``; a block that
-needs hardware or is an interface listing is in ``SKIP`` with the reason. Shell lines that start with ``dynarend``
-(or ``torchrun ... -m dynarend_cli``) are parsed by the CLI's own argparse parser, not run.
+needs hardware or is an interface listing is in ``SKIP`` with the reason.
+
+The shell blocks (tests/docs_shell.py: markers, shortened settings, outputs) run with the installed ``dynarend``,
+each file's blocks in order, in a copy of the inputs :func:`docs_inputs` builds (what the text takes as given: a
+user's bags, their calibration files, an RLBench folder); every command must exit 0 and leave the outputs it names.
+The output lists each command's wall and CPU time (``-s``); skipped blocks are listed in the summary with their
+reasons. CPU in the commands, measured here: README's main chain about 85 s, its ``dynarend run`` chain 24 s, the
+docs' chains 9 s together (2 shared cores; the two README chains run in parallel under ``pytest -n 2``).
 """
 
 from __future__ import annotations
