@@ -15,6 +15,9 @@ import pytest
 
 TESTS = Path(__file__).resolve().parent
 
+#: Session-wide dataset factories (tests/fixtures/datasets.py): each dataset is built once per session.
+pytest_plugins = ["fixtures.datasets"]
+
 #: A module whose text does any of these is integration as a whole: it starts a child process (the CLI, a killed
 #: build, a second interpreter), a Ray cluster, a browser or a pseudo-terminal.
 INTEGRATION_TEXT = re.compile(r"\bsubprocess\b|\bPopen\b|\bimport ray\b|\bray\.init\b|\bimport pty\b|chromium")
@@ -81,24 +84,3 @@ def real_fixtures() -> Path:
     if not REAL_FIXTURES.is_dir():
         pytest.fail(f"real fixtures not found at {REAL_FIXTURES} (set DYNAREND_REAL_FIXTURES to their folder)")
     return REAL_FIXTURES
-
-
-@pytest.fixture(scope="session")
-def augmented_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A dataset of one 25-frame synthetic episode (front, left_shoulder, wrist; 64x48) through ingest, keyframe and
-    augment (1 trajectory of 3 poses per keyframe at 32x32). Read-only: copy it before changing it."""
-    from dynarend_data.augment.stage import AugmentConfig, run_augment
-    from dynarend_data.ingest.run import IngestConfig, run_ingest
-    from dynarend_data.keyframes.heuristics import KeyframeConfig
-    from dynarend_data.keyframes.stage import run_keyframes
-    from dynarend_data.synthetic.config import SynthConfig
-    from dynarend_data.synthetic.run import synthesize
-
-    tmp = tmp_path_factory.mktemp("augmented")
-    cfg = SynthConfig(seed=3, duration_s=3.0, width=64, height=48, camera_rate_hz=8.0, robot_rate_hz=40.0,
-                      wrist_camera=True)
-    rec = synthesize([cfg], tmp / "rec", "mcap").episodes[0]
-    run_ingest(IngestConfig(), [rec.recording], tmp / "ds")
-    run_keyframes(KeyframeConfig(), tmp / "ds")
-    run_augment(AugmentConfig(trajectories=1, frames=3, resolution=32), tmp / "ds")
-    return tmp / "ds"

@@ -4,49 +4,21 @@ from __future__ import annotations
 
 import hashlib
 import io
-import shutil
 import tarfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from fixtures.datasets import copy_dataset
 
-from dynarend_data.dataset.episodes import EpisodeReader
 from dynarend_data.formats.augment import AugmentTrajectory, GeneratedOutput
 from dynarend_data.formats.common import CameraCalibration
 from dynarend_data.formats.keyframes import KeyframesManifest
 from dynarend_data.formats.records import RecordsIndex, ShardEntry
-from dynarend_data.ingest.run import IngestConfig, run_ingest
-from dynarend_data.synthetic.config import SynthConfig
-from dynarend_data.synthetic.episode import generate_episode
-from dynarend_data.synthetic.run import synthesize
 
-# 2 fixed cameras + wrist, 64x48, 8 Hz for 3 s: 25 frames
-SMALL = dict(duration_s=3.0, width=64, height=48, camera_rate_hz=8.0, robot_rate_hz=40.0, wrist_camera=True)
 AUG_SIZE = (40, 30)  # width, height of the fake augment views (not square: exercises resize + crop)
 AUG_POSES = 5  # poses per fake trajectory (pose 0 = the base camera's)
-
-
-def _write_keyframes(cfg: SynthConfig, dataset: Path) -> None:
-    """keyframes.json from the keyframe stage when it exists, else from the synthetic ground truth events."""
-    try:
-        from dynarend_data.keyframes.heuristics import KeyframeConfig
-        from dynarend_data.keyframes.stage import run_keyframes
-    except ImportError:
-        run_keyframes = None  # type: ignore[assignment]
-    if run_keyframes is not None:
-        run_keyframes(KeyframeConfig(), dataset)
-        return
-    ep_dir = next((dataset / "episodes").iterdir())
-    reader = EpisodeReader(ep_dir)
-    t_ns = reader.state()["t_ns"]
-    events = [e.t_ns for e in generate_episode(cfg).meta.keyframe_events]
-    kfs = sorted({int(np.argmin(np.abs(t_ns - t))) for t in events} | {len(t_ns) - 1})
-    nxt = [next(k for k in kfs if k >= t) for t in range(len(t_ns))]
-    KeyframesManifest(method="ground_truth", frame_count=len(t_ns), keyframes=kfs, next_keyframe=nxt).save(
-        ep_dir / KeyframesManifest.FILENAME
-    )
 
 
 def make_augment(dataset: Path, episode: str, keyframe: int, *, trajectories: int = 2, seed: int = 0) -> None:
@@ -89,20 +61,14 @@ def make_augment(dataset: Path, episode: str, keyframe: int, *, trajectories: in
 
 
 @pytest.fixture(scope="session")
-def records_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A dataset of one 25-frame episode (front, left_shoulder, wrist), with keyframes and a fake augment folder
+def records_dataset(small_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The session's small dataset (25 frames; front, left_shoulder, wrist; keyframes) with a fake augment folder
     for every keyframe but the last. Read-only: copy it before changing it."""
-    tmp = tmp_path_factory.mktemp("records_ds")
-    cfg = SynthConfig(seed=3, **SMALL)
-    rec = synthesize([cfg], tmp / "rec", "mcap").episodes[0]
-    dataset = tmp / "ds"
-    run_ingest(IngestConfig(), [rec.recording], dataset)
-    _write_keyframes(cfg, dataset)
+    dataset = copy_dataset(small_dataset, tmp_path_factory.mktemp("records_ds") / "ds")
     ep_dir = next((dataset / "episodes").iterdir())
     kf = KeyframesManifest.load(ep_dir / KeyframesManifest.FILENAME)
     for k in kf.keyframes[:-1]:
         make_augment(dataset, ep_dir.name, k)
-    shutil.rmtree(tmp / "rec")
     return dataset
 
 

@@ -5,14 +5,12 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from dynarend_data.dataset.episodes import EpisodeReader
-from dynarend_data.formats.keyframes import KeyframesManifest
 from dynarend_data.ingest.run import IngestConfig, run_ingest
+from dynarend_data.keyframes.heuristics import KeyframeConfig
+from dynarend_data.keyframes.stage import run_keyframes
 from dynarend_data.synthetic.config import SynthConfig
-from dynarend_data.synthetic.episode import generate_episode
 from dynarend_data.synthetic.run import synthesize
 
 # 64x48, 2 fixed cameras (front, left_shoulder) + wrist, 2 s at 10 Hz: 21 frames
@@ -23,24 +21,6 @@ RECORDS = dict(resolution=32, max_points=2000, generated_views=0, shard_size=300
                depth_codec="npy")
 
 
-def _write_keyframes(cfg: SynthConfig, dataset: Path) -> None:
-    """keyframes.json from the keyframe stage when present, else from the generator's true events."""
-    try:
-        from dynarend_data.keyframes.heuristics import KeyframeConfig
-        from dynarend_data.keyframes.stage import run_keyframes
-    except ImportError:
-        ep_dir = next((dataset / "episodes").iterdir())
-        t_ns = EpisodeReader(ep_dir).state()["t_ns"]
-        events = [e.t_ns for e in generate_episode(cfg).meta.keyframe_events]
-        kfs = sorted({int(np.argmin(np.abs(t_ns - t))) for t in events} | {len(t_ns) - 1})
-        nxt = [next(k for k in kfs if k >= t) for t in range(len(t_ns))]
-        KeyframesManifest(method="ground_truth", frame_count=len(t_ns), keyframes=kfs, next_keyframe=nxt).save(
-            ep_dir / KeyframesManifest.FILENAME
-        )
-        return
-    run_keyframes(KeyframeConfig(), dataset)
-
-
 @pytest.fixture(scope="session")
 def sound_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The sound dataset (read-only: tests copy it before changing it)."""
@@ -48,7 +28,7 @@ def sound_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cfg = SynthConfig(**SMALL)
     rec = synthesize([cfg], tmp / "rec", "mcap").episodes[0]
     run_ingest(IngestConfig(), [rec.recording], tmp / "ds")
-    _write_keyframes(cfg, tmp / "ds")
+    run_keyframes(KeyframeConfig(), tmp / "ds")
     shutil.rmtree(tmp / "rec")
     return tmp / "ds"
 
