@@ -1,9 +1,10 @@
 """Ingest speed: `dynarend ingest` of a 2-camera 640x480 30 Hz ROS1 bag beside the floor, in one run.
 
 The floor is a bare rosbags ``AnyReader`` loop that deserialises every message of the same bag and writes the
-decoded RGB and depth arrays, with the same compression (blosc lz4 + bitshuffle, one frame per chunk, several frames
-per write), to a Zarr store: what any converter must at least do. Ours adds the index pass, synchronisation, robot
-state interpolation, tf lookups, validation and the manifests. Prints medians, frames/s and the ratio.
+decoded RGB and depth arrays, with the store's compression (zstd level 3 + crc32c per frame chunk; one frame per
+chunk, several frames per write, no sharding), to a Zarr store: what any converter must at least do. Ours adds the
+index pass, synchronisation, robot state interpolation, tf lookups, validation and the manifests. Prints medians,
+frames/s and the ratio.
 Run: .venv/bin/python benchmarks/bench_ingest.py [--seconds 5] [--repeats 3]
 """
 
@@ -23,9 +24,9 @@ import numpy as np
 def floor(bag: Path, out: Path, batch: int = 8) -> int:
     import zarr
     from rosbags.highlevel import AnyReader
-    from zarr.codecs import BloscCodec
+    from zarr.codecs import Crc32cCodec, ZstdCodec
 
-    codec = BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle")
+    codec = [ZstdCodec(level=3), Crc32cCodec()]  # the episode store's image codec (ingest/store_writer._image_codec)
     root = zarr.open_group(out, mode="w")
     arrays: dict[str, object] = {}
     buffers: dict[str, list[np.ndarray]] = {}

@@ -134,8 +134,14 @@ class _Layout:
                 self.image_shapes[f"depth/{cam.name}"] = (H, W)
                 self.image_dtypes[f"depth/{cam.name}"] = np.uint16
 
-    def new_batch(self, start: int, n: int) -> _Batch:
-        """Allocate the buffers of one batch of ``n`` frames starting at frame ``start``."""
+    def new_batch(self, start: int, n: int, reuse: _Batch | None = None) -> _Batch:
+        """The buffers of one batch of ``n`` frames starting at frame ``start``: ``reuse``'s when it has ``n`` frames.
+
+        Reusing a written batch's buffers matters: a fresh multi-MB ``np.empty`` is a new mapping that the kernel
+        zero-fills page by page on the first write, a second pass over every frame's bytes.
+        """
+        if reuse is not None and reuse.n == n:
+            return _Batch(start, n, reuse.arrays)
         arrays: dict[str, np.ndarray] = {
             k: np.empty((n, *s), dtype=self.image_dtypes[k]) for k, s in self.image_shapes.items()
         }
@@ -154,6 +160,7 @@ class _Writer:
         self._arrays = arrays
         self._store = store
         self._queue: queue.Queue[_Batch | None] = queue.Queue(maxsize=_QUEUE_BATCHES)
+        self._written: queue.SimpleQueue[_Batch] = queue.SimpleQueue()  # batches whose buffers may be refilled
         self._cancel = threading.Event()
         self.error: BaseException | None = None
         self._failed_key = ""
@@ -171,10 +178,19 @@ class _Writer:
             try:
                 s, e = batch.start, batch.start + batch.n
                 for key, data in batch.arrays.items():
-                    self._arrays[key][s:e] = data
+                    self._arrays[key][s:e] = data  # synchronous: the buffers are free once it returns
             except BaseException as err:
                 self.error = err
                 self._failed_key = key
+            else:
+                self._written.put(batch)
+
+    def written_batch(self) -> _Batch | None:
+        """A batch already written (its buffers free to refill), or None when none is yet."""
+        try:
+            return self._written.get_nowait()
+        except queue.Empty:
+            return None
 
     def _raise(self) -> None:
         err = self.error
@@ -564,7 +580,7 @@ def _stream(
             if i > 0 and t <= t_ns[i - 1]:
                 raise _frame_error(i, f"expected t_ns increasing, found {t} after {int(t_ns[i - 1])} at frame {i - 1}")
             if batch is None:
-                batch = layout.new_batch(i, min(batch_frames, T - i))
+                batch = layout.new_batch(i, min(batch_frames, T - i), writer.written_batch())
             _fill_frame(frame, i, i - batch.start, batch, layout, depth_scale, overflow, poses)
             t_ns[i] = t
             if frame.ee_pose is not None:
