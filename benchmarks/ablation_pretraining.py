@@ -86,6 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--success-trans-m", type=float, default=0.02)
     ap.add_argument("--success-rot-deg", type=float, default=10.0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: the machine is shared)")
+    ap.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu",
+                    help="training device (the held-out evaluation runs on the CPU)")
     ap.add_argument("--quiet", action="store_true", help="only stage lines, no trainer lines")
     ap.add_argument("--report-only", action="store_true",
                     help="train nothing: the table of the runs already finished (a cut-off run's partial table)")
@@ -224,7 +226,7 @@ def jobs(a: argparse.Namespace, seed: int) -> tuple[Any, Any, Any]:
     from dynarend_data.formats.train import TrainJob
 
     model = {"coarse_samples": a.samples[0], "fine_uniform_samples": a.samples[1], "fine_depth_samples": a.samples[2]}
-    common = {"batch_size": a.batch_size, "seed": seed, "device": "cpu", "eval_every": 0, "keep_checkpoints": 1}
+    common = {"batch_size": a.batch_size, "seed": seed, "device": a.device, "eval_every": 0, "keep_checkpoints": 1}
     pre = TrainJob.load(REPO / "configs" / "train_tiny.yaml")
     pre = pre.model_copy(update={"model": {**pre.model, **model}, "train": pre.train.model_copy(update={
         **common, "steps": a.pretrain_steps, "rays_per_view": a.rays, "eval_samples": 2,
