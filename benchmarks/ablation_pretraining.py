@@ -209,8 +209,8 @@ def prepare_data(a: argparse.Namespace, st: Stages) -> dict[str, Any]:
               "generated_views": views}
 
         def records(rc: dict[str, Any] = rc, name: str = name) -> dict[str, Any]:
+            from dynarend_data.records.build import build_records
             from dynarend_data.records.config import RecordsConfig
-            from dynarend_data.records.writer import build_records
 
             rep = build_records(RecordsConfig(**rc), out / "dataset", out / name, overwrite=True)
             return {"samples": rep.index.total_samples}

@@ -67,8 +67,8 @@ PYTHON = [b for b in _blocks() if b[2] == "python"]
 def workdir(augmented_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     import shutil
 
+    from dynarend_data.records.build import build_records
     from dynarend_data.records.config import RecordsConfig
-    from dynarend_data.records.writer import build_records
     from dynarend_data.synthetic.config import SynthConfig
     from dynarend_data.synthetic.run import synthesize
 

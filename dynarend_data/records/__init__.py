@@ -7,7 +7,6 @@
 * :mod:`dynarend_data.records.samples`: the sample plan and each sample's arrays (views, points, action).
 * :mod:`dynarend_data.records.shards`: tar member encoding and :class:`~dynarend_data.records.shards.ShardWriter`.
 * :mod:`dynarend_data.records.merge`: :func:`~dynarend_data.records.merge.merge_records`.
-* :mod:`dynarend_data.records.writer`: re-exports of the above for older importers.
 * :mod:`dynarend_data.records.reader`: :class:`~dynarend_data.records.reader.RecordsDataset`, a torch
   ``IterableDataset`` over the shards (shuffling, worker/rank splitting, resuming, safe decoding).
 

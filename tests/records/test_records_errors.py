@@ -87,7 +87,7 @@ def test_importing_records_does_not_import_torch():
     import subprocess
     import sys
 
-    code = ("import sys, dynarend_data.records, dynarend_data.records.writer, dynarend_data.records.build, "
+    code = ("import sys, dynarend_data.records, dynarend_data.records.shards, dynarend_data.records.build, "
             "dynarend_data.records.merge, dynarend_data.records.layout, "
             "dynarend_cli.cmd_records; print(sorted(m for m in ('torch', 'cv2', 'zarr', 'webdataset') "
             "if m in sys.modules))")
