@@ -5,6 +5,10 @@ plugin (cached per instruction), the forward pass of the phase (bf16 autocast on
 backward, gradient clipping, AdamW, the cosine schedule. Model randomness (mask, ray samples) comes from a generator
 seeded by ``(seed, step, rank)``, data randomness from ``(seed, epoch, sample)``: a resumed run repeats the
 uninterrupted one exactly on CPU.
+
+:func:`train` is the loop; it delegates: ``_open_session`` (run folder, records, model, optimiser, resume or
+``init_from``), :func:`train_step` (one step), ``_StepLog`` (metrics lines), ``_evaluate`` (held-out metrics) and
+``_checkpoint``.
 """
 
 from __future__ import annotations
