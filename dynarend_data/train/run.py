@@ -15,7 +15,7 @@ import numpy as np
 from dynarend_data.errors import TrainError
 from dynarend_data.progress import note, track
 
-__all__ = ["demo_train", "evaluate_run", "inspect_run", "load_run_model"]
+__all__ = ["DEMO_CHECKPOINT", "demo_train", "evaluate_checkpoint", "evaluate_run", "inspect_run", "load_run_model"]
 
 
 def load_run_model(run: Path, device: str = "cpu") -> tuple[Any, Any, Any, dict[str, Any], Path]:
@@ -175,13 +175,45 @@ def inspect_run(run_dir: Path, out_dir: Path, *, views: int = 4) -> list[Path]:
     return written
 
 
-def demo_train(records: Path, out: Path, *, steps: int = 20, log: Callable[[str], None] = print) -> dict[str, float]:
-    """The demo's short run: ``tiny`` pretraining on ``records`` into ``out``, then the held-out evaluation.
+#: The shipped ``tiny`` checkpoint the demo starts from (package data; built by ``scripts/build_demo_checkpoint.py``
+#: from synthetic episodes of the demo's kind, seeds 1..6: the demo's own episode, seed 0, is not among them).
+DEMO_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "demo_tiny"
 
-    ``steps`` steps of batch 4 at lr 2e-3 with ``configs/train_tiny.yaml``'s termination loss, on the CPU, one thread
-    (the demo shares the machine), 16 + 8 + 8 samples per ray (half the ``tiny`` preset's: the demo's ~30 s
-    budget); returns the final metrics (``train_*`` and
-    ``eval_*``).
+
+def evaluate_checkpoint(checkpoint: Path, records: Path, *, samples: int = 8, device: str = "cpu") -> dict[str, float]:
+    """Rendering metrics of a checkpoint on ``samples`` samples of ``records`` spread evenly over all of them.
+
+    Every sample counts as held out: meant for records of episodes the checkpoint was not trained on (the demo's
+    episode for :data:`DEMO_CHECKPOINT`). Returns :func:`~dynarend_data.train.eval.evaluate`'s rendering metrics
+    (``psnr``, ``psnr_constant``, ``depth_absrel``, the diagnostics) and ``samples``.
+    """
+    import torch
+
+    from dynarend_data.train.eval import evaluate
+    from dynarend_data.train.loop import _prep, open_records
+
+    model, lang, job, _state, _ck = load_run_model(checkpoint, device)
+    ds = open_records(Path(records))
+    n = int(ds.total_samples)
+    if n == 0:
+        raise TrainError(f"{records}: no samples to evaluate")
+    pos = np.unique(np.linspace(0, n - 1, min(samples, n)).round().astype(np.int64))
+    res = evaluate(model, ds, pos, _prep(job, model.cfg, False), lang, torch.device(device), actions=False)
+    return {**res.metrics, "samples": float(len(pos))}
+
+
+def demo_train(records: Path, out: Path, *, steps: int = 20, checkpoint: Path | None = None, eval_samples: int = 6,
+               log: Callable[[str], None] = print) -> dict[str, float]:
+    """The demo's run: the shipped checkpoint on the demo's (held-out) episode, then a short run from it.
+
+    First the checkpoint (:data:`DEMO_CHECKPOINT` unless ``checkpoint``) is evaluated on ``eval_samples`` samples
+    spread over ``records``, an episode it never saw (``heldout_*`` metrics). Then ``steps`` steps of ``tiny``
+    pretraining continue from it on ``records`` into ``out`` (batch 4, lr 5e-4, ``configs/train_tiny.yaml``'s
+    termination loss, 16 + 8 + 8 samples per ray: the demo's budget; every 10th sample held out, 4 evaluated). CPU,
+    one thread (the demo shares the machine). Returns ``heldout_*``, ``train_*`` and ``eval_*`` metrics.
+
+    Raises:
+        TrainError: the checkpoint is missing or unreadable (the message names the path).
     """
     import torch
 
@@ -189,15 +221,24 @@ def demo_train(records: Path, out: Path, *, steps: int = 20, log: Callable[[str]
     from dynarend_data.train.config import LossWeights, TrainConfig
     from dynarend_data.train.loop import train
 
+    ck = Path(checkpoint) if checkpoint is not None else DEMO_CHECKPOINT
+    if not (ck / "model.safetensors").is_file():
+        raise TrainError(f"{ck}: the demo's checkpoint is missing (expected model.safetensors and state.json; "
+                         f"build it with scripts/build_demo_checkpoint.py)")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
+        held = evaluate_checkpoint(ck, records, samples=eval_samples)
+        log(f"shipped checkpoint {ck.name} on this episode (never trained on): PSNR {held['psnr']:.2f} dB vs "
+            f"{held['psnr_constant']:.2f} dB constant colour, depth AbsRel {held['depth_absrel']:.3f} "
+            f"({int(held['samples'])} samples)")
         job = TrainJob(preset="tiny", model={"coarse_samples": 16, "fine_depth_samples": 8, "fine_uniform_samples": 8},
-                       train=TrainConfig(phase="pretrain", steps=steps, batch_size=4, lr=2e-3,
+                       train=TrainConfig(phase="pretrain", init_from=str(ck), steps=steps, batch_size=4, lr=5e-4,
                                          warmup_steps=max(1, steps // 10), log_every=max(1, steps // 4),
-                                         eval_samples=1, checkpoint_every=steps, device="cpu",
+                                         eval_samples=4, checkpoint_every=steps, device="cpu",
                                          losses=LossWeights(termination=0.01)))  # as configs/train_tiny.yaml
         report = train(job, records, out, overwrite=True, log=log)
     finally:
         torch.set_num_threads(threads)
-    return {**{f"train_{k}": v for k, v in report.final.items()}, **{f"eval_{k}": v for k, v in report.eval.items()}}
+    return {**{f"heldout_{k}": v for k, v in held.items()}, **{f"train_{k}": v for k, v in report.final.items()},
+            **{f"eval_{k}": v for k, v in report.eval.items()}}
