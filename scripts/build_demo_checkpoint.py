@@ -101,8 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--asset", type=Path, default=DEFAULT_ASSET, help="where the checkpoint goes")
     p.add_argument("--work", type=Path, default=ROOT / "runs" / "demo_checkpoint", help="scratch folder (replaced)")
     p.add_argument("--episodes", type=int, default=6, help="episodes, seeds 1..N (default 6)")
-    p.add_argument("--steps", type=int, nargs="+", default=[300, 450, 450],
-                   help="training steps per stage, each stage starting from the last (default 300 450 450)")
+    p.add_argument("--steps", type=int, nargs="+", default=[300, 450, 450, 900],
+                   help="training steps per stage, each stage starting from the last (default 300 450 450 900)")
     p.add_argument("--first-run", type=Path, help="the run folder of stage DONE-1 of an earlier build with these "
                    "settings: stages 0..DONE-1 are not trained again")
     p.add_argument("--done", type=int, default=1, help="stages that --first-run stands for (default 1)")
