@@ -38,7 +38,7 @@ from pydantic import Field, field_validator
 
 from dynarend_data import __version__
 from dynarend_data.dataset.hashes import augment_input_hash
-from dynarend_data.dataset.layout import trajectory_dir
+from dynarend_data.dataset.layout import CLOUD_FILE, augment_dir, trajectory_dir
 from dynarend_data.errors import AugmentError, DynarendError, GeometryError
 from dynarend_data.formats import AugmentTrajectory, CameraCalibration, DatasetManifest, KeyframesManifest, StageRecord
 from dynarend_data.formats.augment import GeneratedOutput
@@ -266,7 +266,7 @@ def run_augment(
     if generation is not None:  # complete: one atomic exchange puts it in place of the old augment/
         from dynarend_data.io import _replace
 
-        _replace(generation / "augment", dataset / "augment")
+        _replace(augment_dir(generation), augment_dir(dataset))
         shutil.rmtree(generation, ignore_errors=True)
     now = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
     inputs = augment_input_hash(episodes)
@@ -293,7 +293,7 @@ def _generation(dataset: Path, whash: str, overwrite: bool) -> Path | None:
     ``DATASET/.augment-next/augment/`` and swapped in at the end, so a kill or a failure leaves the old trajectories
     whole and never a mix of two configs. A generation left by a killed run of the same config is resumed.
     """
-    current = dataset / "augment"
+    current = augment_dir(dataset)
     root = dataset / GENERATION_DIR
     marker = root / "generation.json"
     mixed = current.is_dir() and (overwrite or any(
@@ -310,7 +310,7 @@ def _generation(dataset: Path, whash: str, overwrite: bool) -> Path | None:
         if same:
             return root
         shutil.rmtree(root)
-    (root / "augment").mkdir(parents=True)
+    augment_dir(root).mkdir(parents=True)
     atomic_write_text(marker, json.dumps({"warp_hash": whash}) + "\n")
     return root
 
@@ -385,7 +385,7 @@ def _augment_keyframe(
         todo.append(t)
     if not todo:
         return
-    cloud_path = kf_dir / "cloud.ply"
+    cloud_path = kf_dir / CLOUD_FILE
     assert isinstance(cfg.workspace, Workspace)  # resolved by run_augment
     cloud: PointCloud = fuse_episode_frame(
         reader, k, workspace=cfg.workspace, voxel_size=cfg.voxel_size, drop_flying=cfg.drop_flying,

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from dynarend_data import __version__
 from dynarend_data.dataset.hashes import keyframes_input_hash
+from dynarend_data.dataset.layout import episode_dir
 from dynarend_data.errors import DynarendError, KeyframeError
 from dynarend_data.formats.base import config_hash
 from dynarend_data.formats.common import StageRecord
@@ -150,7 +151,7 @@ def run_keyframes(
         ds = DatasetManifest.load(manifest_path)
     except DynarendError as err:
         raise KeyframeError(f"reading the dataset: {err}") from err
-    dirs = [dataset / "episodes" / e.id for e in ds.episodes]
+    dirs = [episode_dir(dataset, e.id) for e in ds.episodes]
     missing = [d for d in dirs if not (d / "episode.json").is_file()]
     if missing:
         raise KeyframeError(f"{missing[0]}: episode listed in {manifest_path} but its episode.json is missing")

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from dynarend_data.dataset.layout import episode_augment_dir, episode_dir
 from dynarend_data.errors import DynarendError, FormatError, RecordsError
 from dynarend_data.formats.base import config_hash
 from dynarend_data.formats.dataset import DatasetManifest
@@ -121,7 +122,7 @@ def _load_dataset(dataset: Path) -> tuple[DatasetManifest, dict[str, KeyframesMa
         raise RecordsError(f"{dataset / DatasetManifest.FILENAME}: the dataset has no episodes")
     keyframes: dict[str, KeyframesManifest] = {}
     for ep in sorted(manifest.episodes, key=lambda e: e.id):
-        ep_dir = dataset / "episodes" / ep.id
+        ep_dir = episode_dir(dataset, ep.id)
         if not (ep_dir / EpisodeManifest.FILENAME).is_file():
             raise RecordsError(f"episode {ep.id!r}: {ep_dir / EpisodeManifest.FILENAME} not found (listed in "
                                f"{dataset / DatasetManifest.FILENAME})")
@@ -155,7 +156,7 @@ def _robot_notes(dataset: Path, plan: Sequence[SampleSource]) -> list[str]:
         by_episode.setdefault(src.episode, []).append(src)
     for ep, srcs in by_episode.items():
         try:
-            st = EpisodeReader(dataset / "episodes" / ep).state()
+            st = EpisodeReader(episode_dir(dataset, ep)).state()
         except (FormatError, OSError):
             continue  # the build itself reported it
         if not np.isfinite(st["ee_pose"]).all(axis=1).any():
@@ -198,7 +199,7 @@ def _dataset_hash(dataset: Path, manifest: DatasetManifest, keyframes: dict[str,
     canon = json.dumps(doc, sort_keys=True, separators=(",", ":"))
     parts: list[str] = [f"dataset:{hashlib.sha256(canon.encode()).hexdigest()}"]
     for ep in sorted(keyframes):
-        ep_dir = dataset / "episodes" / ep
+        ep_dir = episode_dir(dataset, ep)
         try:
             parts.append(f"episode:{ep}:{EpisodeManifest.load(ep_dir / EpisodeManifest.FILENAME).content_hash()}")
         except FormatError as err:
@@ -206,7 +207,7 @@ def _dataset_hash(dataset: Path, manifest: DatasetManifest, keyframes: dict[str,
         parts.append(f"keyframes:{ep}:{keyframes[ep].content_hash()}")
         for folder, traj in _augment_manifests(dataset, ep):
             parts.append(f"augment:{ep}:{folder.parent.name}/{folder.name}:{traj.content_hash()}")
-        for feat in sorted((dataset / "augment" / ep).glob("*/features/*.npy")):
+        for feat in sorted(episode_augment_dir(dataset, ep).glob("*/features/*.npy")):
             parts.append(f"features:{ep}:{feat.parent.parent.name}/{feat.name}:{feat.stat().st_size}")
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 

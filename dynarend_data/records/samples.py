@@ -30,7 +30,7 @@ import numpy as np
 
 from dynarend_data.dataset.augment_views import finished_trajectories
 from dynarend_data.dataset.depth import rescale_units, to_metres
-from dynarend_data.dataset.layout import AUGMENT_DEPTH_SCALE
+from dynarend_data.dataset.layout import AUGMENT_DEPTH_SCALE, episode_dir
 from dynarend_data.errors import FormatError, GeometryError, RecordsError
 from dynarend_data.formats.augment import AugmentTrajectory
 from dynarend_data.formats.keyframes import KeyframesManifest
@@ -240,7 +240,7 @@ class _EpisodeSamples:
         self.episode = episode
         self.kf = kf
         try:
-            self.reader = EpisodeReader(dataset / "episodes" / episode)
+            self.reader = EpisodeReader(episode_dir(dataset, episode))
             self.state = self.reader.state()
         except (FormatError, OSError) as err:
             raise RecordsError(f"episode {episode!r}: {err}") from err
