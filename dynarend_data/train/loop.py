@@ -236,6 +236,9 @@ def split_samples(index: Any, holdout_every: int) -> tuple[np.ndarray, np.ndarra
     if split is not None:
         return train_pos, held_pos, (f"warning: the records name an episode-level split, but their shards do not "
                                      f"say which samples are whose (rebuild the records): held out {rule}")
+    if not holdout_every:
+        return train_pos, held_pos, ("no episode-level split in the records and holdout_every 0: every sample "
+                                     "trains, none is held out")
     return train_pos, held_pos, (f"warning: no episode-level split in the records (`dynarend dataset split`, then "
                                  f"rebuild them): held out {rule} of the same episodes, neighbours of training "
                                  f"frames")
