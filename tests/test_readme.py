@@ -268,3 +268,5 @@ def test_a_built_wheel_ships_the_configs_and_pipelines(tmp_path: Path) -> None:
     shipped = {n.split("/share/dynarend-data/", 1)[1] for n in names if "/share/dynarend-data/" in n}
     expected = {p.relative_to(ROOT).as_posix() for d in ("configs", "pipelines") for p in (ROOT / d).glob("*.yaml")}
     assert shipped == expected and "configs/train_tiny.yaml" in shipped
+    assets = {n for n in names if n.startswith("dynarend_data/assets/")}  # the demo's shipped checkpoint
+    assert assets == {f"dynarend_data/assets/demo_tiny/{f}" for f in ("model.safetensors", "state.json")}
