@@ -291,7 +291,7 @@ class EpisodeReader:
             for f, data in self._shard_chunks(arr, Path(root_dir) / arr.path, frames, read=True):
                 try:
                     raw = Zstd().decode(data[:-4])
-                except Exception as err:  # crc32c matched, zstd did not: written wrong, not damaged on disk
+                except RuntimeError as err:  # numcodecs' zstd error: the crc32c matched, so written wrong
                     raise _DamageError(f"frame {f}: cannot be decoded: zstd: {err}") from err
                 if len(raw) != nbytes:
                     raise _DamageError(f"frame {f}: cannot be decoded: {len(raw)} bytes, expected {nbytes}")

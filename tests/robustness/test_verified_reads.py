@@ -92,6 +92,10 @@ def _damaged_copy(dataset: tuple[Path, int], tmp: Path, how: str) -> Path:
     elif how == "garbage":  # frame k's chunk overwritten inside the shard: bytes that are not a zstd frame
         raw[off:off + nbytes] = (bytes(range(256)) * (nbytes // 256 + 1))[:nbytes]
         shard.write_bytes(bytes(raw))
+    elif how == "resigned":  # written wrong: not a zstd frame, but with its own right crc32c (the checksum passes)
+        payload = (bytes(range(256)) * (nbytes // 256 + 1))[:nbytes - 4]
+        raw[off:off + nbytes] = payload + np.uint32(google_crc32c.value(payload)).tobytes()
+        shard.write_bytes(bytes(raw))
     else:  # "absent": the shard's index (re-signed, so whole) lists no chunk for frame k
         index = _index(bytes(raw), n)
         index[k] = 2**64 - 1
@@ -111,7 +115,7 @@ COMMANDS = {
 
 
 CASES = [(c, "missing") for c in sorted(COMMANDS)] + [("records", "garbage"), ("export-colmap", "garbage"),
-                                                      ("augment", "absent")]
+                                                      ("augment", "absent"), ("records", "resigned")]
 
 
 @pytest.mark.parametrize(("command", "how"), CASES)
@@ -124,7 +128,8 @@ def test_a_missing_or_undecodable_rgb_chunk_is_an_error_naming_the_array_and_the
     n = _shard(dataset[0])[1]
     damage = {"missing": f"frames 0-{n - 1}: shard {SHARD_KEY} is missing",
               "garbage": f"frame {k}: cannot be decoded: its chunk in shard {SHARD_KEY} fails its crc32c",
-              "absent": f"frame {k}: its chunk in shard {SHARD_KEY} is missing"}[how]
+              "absent": f"frame {k}: its chunk in shard {SHARD_KEY} is missing",
+              "resigned": f"frame {k}: cannot be decoded: zstd: "}[how]
     assert f"array 'rgb/front', {damage}" in line, line
     assert not (tmp_path / "records" / "index.json").exists()  # nothing that looks complete was written
 
