@@ -2,16 +2,10 @@
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import pytest
-
-from dynarend_data.ingest.run import IngestConfig, run_ingest
-from dynarend_data.keyframes.heuristics import KeyframeConfig
-from dynarend_data.keyframes.stage import run_keyframes
-from dynarend_data.synthetic.config import SynthConfig
-from dynarend_data.synthetic.run import synthesize
+from fixtures.datasets import copy_dataset, keyframed_dataset
 
 # 64x48, 2 fixed cameras (front, left_shoulder) + wrist, 2 s at 10 Hz: 21 frames
 SMALL = dict(seed=5, duration_s=2.0, width=64, height=48, camera_rate_hz=10.0, robot_rate_hz=50.0, wrist_camera=True)
@@ -24,13 +18,7 @@ RECORDS = dict(resolution=32, max_points=2000, generated_views=0, shard_size=300
 @pytest.fixture(scope="session")
 def sound_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The sound dataset (read-only: tests copy it before changing it)."""
-    tmp = tmp_path_factory.mktemp("validate_ds")
-    cfg = SynthConfig(**SMALL)
-    rec = synthesize([cfg], tmp / "rec", "mcap").episodes[0]
-    run_ingest(IngestConfig(), [rec.recording], tmp / "ds")
-    run_keyframes(KeyframeConfig(), tmp / "ds")
-    shutil.rmtree(tmp / "rec")
-    return tmp / "ds"
+    return keyframed_dataset(tmp_path_factory.mktemp("validate_ds"), **SMALL)
 
 
 @pytest.fixture(scope="session")
@@ -58,10 +46,10 @@ def sound_png_records(sound_dataset: Path, tmp_path_factory: pytest.TempPathFact
 @pytest.fixture
 def dataset(sound_dataset: Path, tmp_path: Path) -> Path:
     """A private copy of the sound dataset to break."""
-    return Path(shutil.copytree(sound_dataset, tmp_path / "ds"))
+    return copy_dataset(sound_dataset, tmp_path / "ds")
 
 
 @pytest.fixture
 def records(sound_records: Path, tmp_path: Path) -> Path:
     """A private copy of the sound records to break."""
-    return Path(shutil.copytree(sound_records, tmp_path / "rec"))
+    return copy_dataset(sound_records, tmp_path / "rec")
