@@ -350,17 +350,28 @@ def _remove_partial(tmp: Path) -> None:
     """Remove a failed write's temporary folder, waiting briefly for writes still in flight.
 
     A library with its own I/O thread (zarr v3's event loop: ``asyncio.gather`` raises the first error while the
-    other writes of the batch go on) can create a file after the exception reached us, which makes one ``rmtree``
-    leave a half-emptied folder behind. Retrying for up to 1.5 s (only on this failure path) removes it whole.
+    other writes of the batch go on) can create a file after the exception reached us, even after one ``rmtree``
+    emptied the folder (a late ``zarr.json`` recreates it). So the folder must stay gone for
+    :data:`_PARTIAL_QUIET_S` before this returns, retried for up to :data:`_PARTIAL_LIMIT_S` (this failure path
+    only).
     """
     import time
 
-    for delay in (0.0, 0.05, 0.1, 0.2, 0.4, 0.8):
-        if delay:
-            time.sleep(delay)
+    deadline = time.monotonic() + _PARTIAL_LIMIT_S
+    while True:
         shutil.rmtree(tmp, ignore_errors=True)
         if not tmp.exists():
+            time.sleep(_PARTIAL_QUIET_S)
+            if not tmp.exists():
+                return
+        if time.monotonic() > deadline:
             return
+        time.sleep(0.05)
+
+
+#: How long a failed write's temporary folder must stay removed, and how long removing it may be retried (seconds).
+_PARTIAL_QUIET_S = 0.2
+_PARTIAL_LIMIT_S = 3.0
 
 
 # ---------------------------------------------------------------------------------------------------- locks
