@@ -63,6 +63,7 @@ The mask is True exactly where the output shows a point; ``rgb`` and ``depth`` a
 from __future__ import annotations
 
 import math
+import os
 import sys
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
@@ -97,6 +98,10 @@ _EMPTY_KEY = (1 << 63) - 1  # int64 max: no point in this pixel
 _INDEX_MASK = (1 << 32) - 1
 _CHUNK_PIXELS = {"cpu": 1 << 17, "cuda": 1 << 23}  # pixels of the poses rendered together
 _CHUNK_POINTS = {"cpu": 1 << 23, "cuda": 1 << 27}  # point projections of the poses rendered together
+#: Environment variable choosing the CPU kernel of ``method="pullpush"``: ``auto`` (default: the C extension
+#: ``dynarend_data.geometry._pullpush_c`` when it imports, else torch), ``c`` (the C kernel, an error if it is not
+#: built) or ``torch`` (the torch reference, as on CUDA).
+RENDER_KERNEL_ENV = "DYNAREND_RENDER_KERNEL"
 
 
 @dataclass(frozen=True)
@@ -350,6 +355,16 @@ def render_points(
         if isinstance(radii, np.ndarray):
             radii = radii[finite]
     N = pts.shape[0]
+    kernel = _c_kernel() if _c_kernel_wanted(radii, pullpush, dev) else None
+    if kernel is not None:
+        res = _render_pullpush_c(
+            kernel, pts, cols, radii, intrinsics, T, near, depth_tolerance, max_radius_px, trim_boundary, blend
+        )
+        if edge_filter is not None:
+            z_t, m_t = torch.from_numpy(res.depth), torch.from_numpy(res.mask)
+            keep = (m_t & ~_depth_edges(z_t, m_t, edge_filter)).numpy()
+            res = SplatResult(res.rgb * keep[..., None], res.depth * keep, keep)
+        return res
     rgba = torch.zeros((F, H, W), dtype=torch.int32, device=dev)
     depth = torch.zeros((F, H, W), dtype=torch.float32, device=dev)
     mask = torch.zeros((F, H, W), dtype=torch.bool, device=dev)
@@ -402,6 +417,92 @@ def render_points(
             mask[f0:f1] = hit
     rgb = np.ascontiguousarray(rgba.cpu().numpy().view(np.uint8).reshape(F, H, W, 4)[..., :3])
     return SplatResult(rgb, depth.cpu().numpy(), mask.cpu().numpy())
+
+
+def _c_kernel_wanted(radii: np.ndarray | float | None, pullpush: bool, dev: torch.device) -> bool:
+    """Whether a render may use the C kernel: ``method="pullpush"`` with splatting, on the CPU."""
+    splat = radii is None or isinstance(radii, np.ndarray) or radii > 0
+    return pullpush and splat and dev.type == "cpu"
+
+
+def _c_kernel() -> Any:
+    """Return the C pull-push module as ``RENDER_KERNEL_ENV`` selects it, or None for the torch path."""
+    choice = os.environ.get(RENDER_KERNEL_ENV, "auto").strip().lower() or "auto"
+    if choice not in ("auto", "c", "torch"):
+        raise GeometryError(f"{RENDER_KERNEL_ENV}: expected 'auto', 'c' or 'torch', found {choice!r}")
+    if choice == "torch":
+        return None
+    try:
+        from dynarend_data.geometry import _pullpush_c  # type: ignore[attr-defined]
+    except ImportError as err:
+        if choice == "c":
+            raise GeometryError(
+                f"{RENDER_KERNEL_ENV}=c: the C extension dynarend_data.geometry._pullpush_c is not built ({err}); "
+                "reinstall with `pip install -e .` (needs a C compiler)"
+            ) from err
+        return None
+    return _pullpush_c
+
+
+def _render_pullpush_c(
+    kernel: Any,
+    pts: np.ndarray,
+    cols: np.ndarray,
+    radii: np.ndarray | float | None,
+    K: CameraIntrinsics,
+    T: np.ndarray,
+    near: float,
+    depth_tolerance: float | None,
+    max_radius_px: float,
+    trim_boundary: bool,
+    blend: bool,
+) -> SplatResult:
+    """``method="pullpush"`` on the CPU with the C kernel: the torch path's render (pass 1, fill, trim, blend).
+
+    The poses are split into ``torch.get_num_threads()`` contiguous shares, each rendered by one thread with the GIL
+    released (no OpenMP in the extension: torch ships its own runtime).
+    """
+    import torch
+
+    from dynarend_data.geometry.pullpush import pullpush_levels
+
+    F, H, W, N = T.shape[0], K.height, K.width, pts.shape[0]
+    rgb = np.zeros((F, H, W, 3), np.uint8)
+    depth = np.zeros((F, H, W), np.float32)
+    mask = np.zeros((F, H, W), np.bool_)
+    if N == 0:
+        return SplatResult(rgb, depth, mask)
+    if radii is None:
+        raise GeometryError("render_points: the C pull-push kernel needs point radii")  # pragma: no cover
+    xyz = np.ascontiguousarray(pts.T)
+    rec = np.zeros((N, 8), np.float32)  # per point x, y, z, radius, RGB bytes: the gather of each pixel's point
+    rec[:, :3] = pts
+    rec[:, 3] = radii
+    rec[:, 4:5].view(np.uint8)[:, :3] = cols
+    # The projection of the torch path (_zbuffer), as float32 [A | b] per pose.
+    Kh = np.array([[K.fx, 0.0, K.cx + 1.5], [0.0, K.fy, K.cy + 1.5], [0, 0, 1]])
+    R_cb = np.swapaxes(T[:, :3, :3], 1, 2)
+    t_cb = -(R_cb @ T[:, :3, 3:])
+    mats = np.ascontiguousarray(
+        np.concatenate([(Kh @ R_cb).astype(np.float32), (Kh @ t_cb).astype(np.float32)], axis=2)
+    )
+    args = (
+        xyz[0], xyz[1], xyz[2], rec, mats, rgb, depth, mask, W, H, math.sqrt(K.fx * K.fy), near,
+        -1.0 if depth_tolerance is None else depth_tolerance, max_radius_px, pullpush_levels(max_radius_px),
+        int(trim_boundary), int(blend),
+    )  # fmt: skip
+    workers = max(1, min(F, torch.get_num_threads()))
+    if workers == 1:
+        kernel.render(*args, 0, F)
+    else:
+        import itertools
+        from concurrent.futures import ThreadPoolExecutor
+
+        bounds = [F * k // workers for k in range(workers + 1)]
+        with ThreadPoolExecutor(workers) as pool:
+            for fut in [pool.submit(kernel.render, *args, a, b) for a, b in itertools.pairwise(bounds)]:
+                fut.result()
+    return SplatResult(rgb, depth, mask)
 
 
 def _pullpush(
