@@ -4,7 +4,8 @@ Peer: ``open3d.t.geometry.PointCloud.project_to_rgbd_image`` (positions + colour
 camera-from-world ``inv(T_base_cam)`` as tensors), once per pose. Ours: ``render_points`` batched over the 25 poses,
 on the same inputs in the same run, as a pure z-buffer (``splat_radius=0``, the same task as open3d's) and with
 footprint splats (per-point radii computed once, as the augment stage does, and their cost printed apart), and with
-the pull-push hole filling (``method="pullpush"``, the same radii). Output
+the pull-push hole filling (``method="pullpush"``, the same radii), both with its torch reference kernel and with its C
+kernel (``dynarend_data.geometry._pullpush_c``, the CPU default; ``DYNAREND_RENDER_KERNEL`` picks one). Output
 check: where both render, the fraction of pixels whose depths agree within 1 mm, and both renders' pixel counts.
 On a shared CPU, torch's multi-threaded ops stall when another process holds a core (each op waits for its
 threads); ``--threads 1`` shows the single-thread figure, steadier under contention.
@@ -14,6 +15,7 @@ Run: .venv/bin/python benchmarks/bench_splat.py [--repeats N] [--points N] [--de
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import time
@@ -60,6 +62,21 @@ def open3d_render(points: np.ndarray, colors: np.ndarray, K: Any, poses: np.ndar
     return run
 
 
+def with_kernel(kernel: str, fn: Callable[[], Any]) -> Any:
+    """Call ``fn`` with ``DYNAREND_RENDER_KERNEL=kernel`` (``torch`` or ``c``), restoring the variable after."""
+    from dynarend_data.geometry.splat import RENDER_KERNEL_ENV
+
+    before = os.environ.get(RENDER_KERNEL_ENV)
+    os.environ[RENDER_KERNEL_ENV] = kernel
+    try:
+        return fn()
+    finally:
+        if before is None:
+            del os.environ[RENDER_KERNEL_ENV]
+        else:
+            os.environ[RENDER_KERNEL_ENV] = before
+
+
 def timed(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
     """Median wall time of ``repeats`` calls after one warm-up call, and the last result."""
     out = fn()
@@ -93,10 +110,15 @@ def main() -> None:
         "peer": peer,
         "zbuf": lambda: render_points(points, colors, K, poses, splat_radius=0.0, device=args.device),
         "splat": lambda: render_points(points, colors, K, poses, splat_radius=radii, device=args.device),
-        "pullpush": lambda: render_points(
-            points, colors, K, poses, splat_radius=radii, device=args.device, method="pullpush"
+        "pullpush": lambda: with_kernel(
+            "torch",
+            lambda: render_points(points, colors, K, poses, splat_radius=radii, device=args.device, method="pullpush"),
         ),
     }
+    if args.device == "cpu":
+        runs["pullpush_c"] = lambda: with_kernel(
+            "c", lambda: render_points(points, colors, K, poses, splat_radius=radii, device="cpu", method="pullpush")
+        )
     # Interleaved (peer, ours, ours-splat) rounds: on a shared machine the load drifts between blocks of runs, so
     # each round's ratio compares runs made seconds apart; the medians of times and of per-round ratios are printed.
     results = {name: fn() for name, fn in runs.items()}  # warm-up
@@ -131,9 +153,25 @@ def main() -> None:
         f"   ratio open3d/ours {r_splat:.2f}x"
     )
     print(
-        f"ours render_points, pull-push:       {t_pp * 1e3:7.1f} ms  ({t_pp / F * 1e3:.1f} ms/pose)"
+        f"ours render_points, pull-push torch: {t_pp * 1e3:7.1f} ms  ({t_pp / F * 1e3:.1f} ms/pose)"
         f"   ratio open3d/ours {r_pp:.2f}x; footprint/pull-push {r_pp_splat:.2f}x"
     )
+    if "pullpush_c" in times:
+        t_c = statistics.median(times["pullpush_c"])
+        r_c = statistics.median(p / o for p, o in zip(times["peer"], times["pullpush_c"]))
+        r_c_torch = statistics.median(t / o for t, o in zip(times["pullpush"], times["pullpush_c"]))
+        cpp, tpp = results["pullpush_c"], results["pullpush"]
+        both_pp = cpp.mask & tpp.mask
+        drgb = np.abs(cpp.rgb.astype(int) - tpp.rgb).max(-1)[both_pp]
+        print(
+            f"ours render_points, pull-push (C):   {t_c * 1e3:7.1f} ms  ({t_c / F * 1e3:.1f} ms/pose)"
+            f"   ratio open3d/ours {r_c:.2f}x; torch/C {r_c_torch:.2f}x"
+        )
+        print(
+            f"pull-push C vs torch: masks differ on {int((cpp.mask != tpp.mask).sum())} px, rgb max diff "
+            f"{int(drgb.max(initial=0))} (off on {int((drgb > 0).sum())} px), depth max diff "
+            f"{float(np.abs(cpp.depth - tpp.depth)[both_pp].max(initial=0)):.2e} m"
+        )
     print(f"ours point_radii (once per cloud, both splats): {t_radii * 1e3:7.1f} ms")
     print(
         f"equal output (z-buffer): open3d renders {int((depth_peer > 0).sum())} px, ours {int(ours.mask.sum())} px, "

@@ -48,7 +48,7 @@ typedef struct {
     float *du, *dv;         /* level 0 (H * W) */
     uint8_t *mask;          /* H * W */
     float *zo, *ro, *rgbo;  /* H * W, rgbo 3 per pixel */
-    float *acc;             /* blend: 9 bordered planes */
+    float *acc;             /* blend: a ring of 3 rows of 9 bordered planes */
     float *blended;         /* blend: 4 rows of sums */
     uint8_t *outl;          /* H * W */
     int32_t *bpix;          /* projection block */
@@ -98,7 +98,7 @@ static int work_alloc(Work *w, const Params *p) {
     w->zo = malloc(HW * sizeof(float));
     w->ro = malloc(HW * sizeof(float));
     w->rgbo = malloc(HW * 3 * sizeof(float));
-    w->acc = malloc((size_t)(p->H + 2) * (p->W + 2) * 9 * sizeof(float));
+    w->acc = malloc((size_t)3 * 9 * (p->W + 2) * sizeof(float));
     w->blended = malloc((size_t)p->W * 4 * sizeof(float));
     w->outl = malloc(HW);
     w->bpix = malloc(BLOCK * sizeof(int32_t));
@@ -218,6 +218,23 @@ static void zbuffer(const Params *p, const float *M, Work *w) {
             const uint64_t key = ((uint64_t)bhigh[j] << 32) | (uint64_t)(uint32_t)(i0 + j);
             const uint64_t old = keys[bpix[j]];
             keys[bpix[j]] = key < old ? key : old;
+        }
+    }
+}
+
+/* The outputs of a pose: mask, depth (0 off the mask), colour rounded half to even (as torch.round, by the 1.5 * 2^23
+   trick on the clamped value: no libm call, so it vectorises) and clamped to 0..255. */
+static void pack(int n, const uint8_t *restrict mask, const float *restrict zo, const float *restrict rgbo,
+                 uint8_t *restrict out_mask, float *restrict out_depth, uint8_t *restrict out_rgb) {
+    for (int o = 0; o < n; o++) {
+        const float m = (float)mask[o];
+        out_mask[o] = mask[o];
+        out_depth[o] = m * zo[o];
+        for (int c = 0; c < 3; c++) {
+            float r = rgbo[3 * o + c];
+            r = r < 0.0f ? 0.0f : (r > 255.0f ? 255.0f : r);
+            r = (r + 12582912.0f) - 12582912.0f;
+            out_rgb[3 * o + c] = (uint8_t)(int32_t)(r * m);
         }
     }
 }
@@ -464,33 +481,37 @@ static void render_pose(const Params *p, const float *M, Work *w, uint8_t *out_r
     }
     /* Blend (blend_samples): each pixel's 3 x 3 neighbours' samples at their exact positions. */
     if (p->blend) {
-        /* Planes with a zero border, (H + 2) x (W + 2): per sample its weights on the 3 columns and the 3 rows around
-           it (blend_samples' wx, wy; 0 where nothing is rendered) and its colour. */
+        /* Per image row r, 9 planes of W + 2 floats with a zero border: per sample its weights on the 3 columns and
+           the 3 rows around it (blend_samples' wx, wy; 0 where nothing is rendered) and its colour; a ring of the 3
+           rows around the output row (zeros above and below the image), so that they stay in the L1 cache. */
         const int Wa = W + 2;
-        const size_t PA = (size_t)(H + 2) * Wa;
-        float *pl = w->acc; /* wx[3], wy[3], r, g, b */
-        memset(pl, 0, PA * 9 * sizeof(float));
-        for (int v = 0; v < H; v++) {
-            const uint8_t *restrict fl = filled + (size_t)v * Wp, *restrict mk = mask + (size_t)v * W;
-            const float *restrict dur = w->du + (size_t)v * W, *restrict dvr = w->dv + (size_t)v * W;
-            const float *restrict cr = rgbo + (size_t)v * W * 3;
-            float *wx0 = pl + (size_t)(v + 1) * Wa + 1;
-            blend_row(W, mk, fl, dur, dvr, cr, wx0, wx0 + PA, wx0 + 2 * PA, wx0 + 3 * PA, wx0 + 4 * PA, wx0 + 5 * PA,
-                      wx0 + 6 * PA, wx0 + 7 * PA, wx0 + 8 * PA);
-        }
-        /* Per pixel the weighted mean over its 3 x 3 neighbours' samples, accumulated in the reference's order
-           (rows of offsets, then columns); the sample of q = p + o lies at o + (du, dv) from p. */
-        float *acc = w->blended; /* 4 rows of W */
-        for (int v = 0; v < H; v++) {
-            float *restrict s0 = acc, *restrict s1 = acc + W, *restrict s2 = acc + 2 * W, *restrict s3 = acc + 3 * W;
+        float *ring = w->acc;
+        memset(ring, 0, (size_t)3 * 9 * Wa * sizeof(float));
+#define SLOT(r) (ring + (size_t)(((r) + 3) % 3) * 9 * Wa)
+        for (int r = 0; r <= H; r++) {
+            /* planes of row r (zeros for r == H), then the output row r - 1 */
+            float *sl = SLOT(r);
+            if (r < H) {
+                const size_t o = (size_t)r * W;
+                blend_row(W, mask + o, filled + (size_t)r * Wp, w->du + o, w->dv + o, rgbo + 3 * o, sl + 1,
+                          sl + Wa + 1, sl + 2 * Wa + 1, sl + 3 * Wa + 1, sl + 4 * Wa + 1, sl + 5 * Wa + 1,
+                          sl + 6 * Wa + 1, sl + 7 * Wa + 1, sl + 8 * Wa + 1);
+            } else {
+                memset(sl, 0, (size_t)9 * Wa * sizeof(float));
+            }
+            const int v = r - 1;
+            if (v < 0) continue;
+            /* Per pixel the weighted mean over its 3 x 3 neighbours' samples, accumulated in the reference's order
+               (rows of offsets, then columns); the sample of q = p + o lies at o + (du, dv) from p. */
+            float *restrict s0 = w->blended, *restrict s1 = s0 + W, *restrict s2 = s0 + 2 * W, *restrict s3 = s0 + 3 * W;
             for (int u = 0; u < W; u++) s0[u] = s1[u] = s2[u] = s3[u] = 0.0f;
             for (int oy = -1; oy <= 1; oy++) {
+                const float *row = SLOT(v + oy);
                 for (int ox = -1; ox <= 1; ox++) {
-                    const size_t a = (size_t)(v + 1 + oy) * Wa + 1 + ox;
-                    const float *restrict wx = pl + (size_t)(1 + ox) * PA + a;
-                    const float *restrict wy = pl + (size_t)(4 + oy) * PA + a;
-                    const float *restrict cr = pl + 6 * PA + a, *restrict cg = pl + 7 * PA + a;
-                    const float *restrict cb = pl + 8 * PA + a;
+                    const float *restrict wx = row + (size_t)(1 + ox) * Wa + 1 + ox;
+                    const float *restrict wy = row + (size_t)(4 + oy) * Wa + 1 + ox;
+                    const float *restrict cr = row + (size_t)6 * Wa + 1 + ox, *restrict cg = row + (size_t)7 * Wa + 1 + ox;
+                    const float *restrict cb = row + (size_t)8 * Wa + 1 + ox;
                     for (int u = 0; u < W; u++) {
                         const float wt = wx[u] * wy[u];
                         s0[u] += wt;
@@ -500,25 +521,17 @@ static void render_pose(const Params *p, const float *M, Work *w, uint8_t *out_r
                     }
                 }
             }
+            float *out = rgbo + (size_t)v * W * 3; /* row v's samples are in the ring already */
             for (int u = 0; u < W; u++) {
-                const size_t o = (size_t)v * W + u;
                 const float d = s0[u] > 1e-20f ? s0[u] : 1e-20f;
-                rgbo[3 * o] = s1[u] / d;
-                rgbo[3 * o + 1] = s2[u] / d;
-                rgbo[3 * o + 2] = s3[u] / d;
+                out[3 * u] = s1[u] / d;
+                out[3 * u + 1] = s2[u] / d;
+                out[3 * u + 2] = s3[u] / d;
             }
         }
+#undef SLOT
     }
-    for (size_t o = 0; o < (size_t)H * W; o++) {
-        int m = mask[o];
-        out_mask[o] = (uint8_t)m;
-        out_depth[o] = m ? zo[o] : 0.0f;
-        for (int c = 0; c < 3; c++) {
-            float r = nearbyintf(rgbo[3 * o + c]);
-            r = r < 0.0f ? 0.0f : (r > 255.0f ? 255.0f : r);
-            out_rgb[3 * o + c] = m ? (uint8_t)r : 0;
-        }
-    }
+    pack(H * W, mask, zo, rgbo, out_mask, out_depth, out_rgb);
 }
 
 static int check(Py_buffer *b, Py_ssize_t n, const char *name) {
