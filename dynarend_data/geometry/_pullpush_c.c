@@ -22,10 +22,16 @@
 #include <stdlib.h>
 #include <string.h>
 
+#if defined(__GNUC__) || defined(__clang__)
+#define INLINE static inline __attribute__((always_inline))
+#else
+#define INLINE static inline
+#endif
+
 #define NCH 6 /* pyramid channels: weight, depth, radius, r, g, b */
 #define EMPTY_KEY UINT64_MAX
 #define BLOCK 256
-#define PREFETCH 24 /* pixels ahead */
+#define PREFETCH 128 /* pixels ahead */
 
 typedef struct {
     Py_ssize_t N;
@@ -139,7 +145,7 @@ static inline float exp_neg(float x) {
 
 /* One row of the blend's planes: per sample its weights on the 3 columns and rows around it and its colour, 0 where
    nothing is rendered. Selections as products with 0 / 1 (exact on finite values): they vectorise, branches do not. */
-static void blend_row(int W, const uint8_t *restrict mk, const uint8_t *restrict fl, const float *restrict dur,
+INLINE void blend_row(int W, const uint8_t *restrict mk, const uint8_t *restrict fl, const float *restrict dur,
                       const float *restrict dvr, const float *restrict cr, float *restrict wx0, float *restrict wx1,
                       float *restrict wx2, float *restrict wy0, float *restrict wy1, float *restrict wy2,
                       float *restrict c0, float *restrict c1, float *restrict c2) {
@@ -175,6 +181,49 @@ static inline void bilinear_taps(int i, int n, int *i0, int *i1, float *w0, floa
     }
 }
 
+/* One output row of the blend: per pixel the weighted sums over its 3 x 3 neighbours' samples (rows r0, r1, r2 of the
+   ring: 9 planes of Wa floats each, see render_pose), accumulated in the reference's order (rows of offsets, then
+   columns); the sample of q = p + o lies at o + (du, dv) from p, so it weighs wx[1 + ox](q) * wy[1 + oy](q). */
+INLINE void blend_accumulate(int W, int Wa, const float *restrict r0, const float *restrict r1,
+                             const float *restrict r2, float *restrict sums) {
+    const float *rows[3] = {r0, r1, r2};
+    float *restrict s0 = sums, *restrict s1 = sums + W, *restrict s2 = sums + 2 * W, *restrict s3 = sums + 3 * W;
+    for (int u = 0; u < W; u++) {
+        float a0 = 0.0f, a1 = 0.0f, a2 = 0.0f, a3 = 0.0f;
+        for (int oy = 0; oy < 3; oy++) {
+            const float *restrict row = rows[oy] + u; /* plane k of the row: row[k * Wa + 1 + ox] */
+            for (int ox = -1; ox <= 1; ox++) {
+                const float wt = row[(size_t)(1 + ox) * Wa + 1 + ox] * row[(size_t)(3 + oy) * Wa + 1 + ox];
+                a0 += wt;
+                a1 += wt * row[(size_t)6 * Wa + 1 + ox];
+                a2 += wt * row[(size_t)7 * Wa + 1 + ox];
+                a3 += wt * row[(size_t)8 * Wa + 1 + ox];
+            }
+        }
+        s0[u] = a0;
+        s1[u] = a1;
+        s2[u] = a2;
+        s3[u] = a3;
+    }
+}
+
+/* The blended colours of a row: the weighted sums over the weight sum (divisions, as the reference: vectorised over
+   the planar sums, then interleaved). */
+INLINE void blend_normalise(int W, float *restrict sums, float *restrict out) {
+    float *restrict s0 = sums, *restrict s1 = sums + W, *restrict s2 = sums + 2 * W, *restrict s3 = sums + 3 * W;
+    for (int u = 0; u < W; u++) {
+        const float d = s0[u] > 1e-20f ? s0[u] : 1e-20f;
+        s1[u] = s1[u] / d;
+        s2[u] = s2[u] / d;
+        s3[u] = s3[u] / d;
+    }
+    for (int u = 0; u < W; u++) {
+        out[3 * u] = s1[u];
+        out[3 * u + 1] = s2[u];
+        out[3 * u + 2] = s3[u];
+    }
+}
+
 /* Same-surface tolerance of the pyramid at a level (pullpush_fill's tol). */
 static inline float tol(const Params *p, float zl, int level) {
     float base = p->dt < 0.0f ? 0.01f * zl : p->dt;
@@ -182,7 +231,7 @@ static inline float tol(const Params *p, float zl, int level) {
 }
 
 /* Pass 1 (_zbuffer, centred): per pixel the most central point of the front depth layer. */
-static void zbuffer(const Params *p, const float *M, Work *w) {
+INLINE void zbuffer(const Params *p, const float *M, Work *w) {
     const int W = p->W, H = p->H;
     const float A00 = M[0], A01 = M[1], A02 = M[2], b0 = M[3];
     const float A10 = M[4], A11 = M[5], A12 = M[6], b1 = M[7];
@@ -224,7 +273,7 @@ static void zbuffer(const Params *p, const float *M, Work *w) {
 
 /* The outputs of a pose: mask, depth (0 off the mask), colour rounded half to even (as torch.round, by the 1.5 * 2^23
    trick on the clamped value: no libm call, so it vectorises) and clamped to 0..255. */
-static void pack(int n, const uint8_t *restrict mask, const float *restrict zo, const float *restrict rgbo,
+INLINE void pack(int n, const uint8_t *restrict mask, const float *restrict zo, const float *restrict rgbo,
                  uint8_t *restrict out_mask, float *restrict out_depth, uint8_t *restrict out_rgb) {
     for (int o = 0; o < n; o++) {
         const float m = (float)mask[o];
@@ -503,31 +552,8 @@ static void render_pose(const Params *p, const float *M, Work *w, uint8_t *out_r
             if (v < 0) continue;
             /* Per pixel the weighted mean over its 3 x 3 neighbours' samples, accumulated in the reference's order
                (rows of offsets, then columns); the sample of q = p + o lies at o + (du, dv) from p. */
-            float *restrict s0 = w->blended, *restrict s1 = s0 + W, *restrict s2 = s0 + 2 * W, *restrict s3 = s0 + 3 * W;
-            for (int u = 0; u < W; u++) s0[u] = s1[u] = s2[u] = s3[u] = 0.0f;
-            for (int oy = -1; oy <= 1; oy++) {
-                const float *row = SLOT(v + oy);
-                for (int ox = -1; ox <= 1; ox++) {
-                    const float *restrict wx = row + (size_t)(1 + ox) * Wa + 1 + ox;
-                    const float *restrict wy = row + (size_t)(4 + oy) * Wa + 1 + ox;
-                    const float *restrict cr = row + (size_t)6 * Wa + 1 + ox, *restrict cg = row + (size_t)7 * Wa + 1 + ox;
-                    const float *restrict cb = row + (size_t)8 * Wa + 1 + ox;
-                    for (int u = 0; u < W; u++) {
-                        const float wt = wx[u] * wy[u];
-                        s0[u] += wt;
-                        s1[u] += wt * cr[u];
-                        s2[u] += wt * cg[u];
-                        s3[u] += wt * cb[u];
-                    }
-                }
-            }
-            float *out = rgbo + (size_t)v * W * 3; /* row v's samples are in the ring already */
-            for (int u = 0; u < W; u++) {
-                const float d = s0[u] > 1e-20f ? s0[u] : 1e-20f;
-                out[3 * u] = s1[u] / d;
-                out[3 * u + 1] = s2[u] / d;
-                out[3 * u + 2] = s3[u] / d;
-            }
+            blend_accumulate(W, Wa, SLOT(v - 1), SLOT(v), SLOT(v + 1), w->blended);
+            blend_normalise(W, w->blended, rgbo + (size_t)v * W * 3); /* row v's samples are in the ring already */
         }
 #undef SLOT
     }

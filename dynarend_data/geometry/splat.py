@@ -475,7 +475,11 @@ def _render_pullpush_c(
     if radii is None:
         raise GeometryError("render_points: the C pull-push kernel needs point radii")  # pragma: no cover
     xyz = np.ascontiguousarray(pts.T)
-    rec = np.zeros((N, 8), np.float32)  # per point x, y, z, radius, RGB bytes: the gather of each pixel's point
+    # per point x, y, z, radius, RGB bytes, pads: the gather of each pixel's point, 32-byte records aligned to cache
+    # lines (a record straddling two lines costs two misses)
+    buf = np.zeros(N * 8 + 16, np.float32)
+    off = (-buf.ctypes.data % 64) // 4
+    rec = buf[off : off + N * 8].reshape(N, 8)
     rec[:, :3] = pts
     rec[:, 3] = radii
     rec[:, 4:5].view(np.uint8)[:, :3] = cols

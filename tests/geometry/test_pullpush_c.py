@@ -9,6 +9,7 @@ differently by an ulp, which moves a rounded channel by one level now and then.
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -69,6 +70,11 @@ def test_the_extension_is_built_and_used_by_default(monkeypatch: pytest.MonkeyPa
     )
 
     assert _pullpush_c.VERSION == 1
+    src = Path(splat.__file__).with_name("_pullpush_c.c")  # in a source checkout (an editable install)
+    if src.exists():
+        assert Path(_pullpush_c.__file__).stat().st_mtime >= src.stat().st_mtime, (
+            f"{_pullpush_c.__file__} is older than {src}: rebuild it with `.venv/bin/pip install -e . --no-deps`"
+        )
     monkeypatch.delenv(RENDER_KERNEL_ENV, raising=False)
     assert splat._c_kernel() is _pullpush_c
     monkeypatch.setenv(RENDER_KERNEL_ENV, "torch")
