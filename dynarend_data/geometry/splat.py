@@ -57,6 +57,12 @@ footprint's (34.32 vs 34.36 dB, 9 poses of a 30-degree trajectory) with more cov
 camera has fewer holes (0.0007 vs 0.0089), but a close-up from the left shoulder has 1.8x the footprint's (0.020 vs
 0.011, along outlines seen at a grazing angle), so the footprint splat stays the default.
 
+On the CPU, ``method="pullpush"`` runs the C extension ``dynarend_data.geometry._pullpush_c`` when it is built (by
+``pip install -e .``): the same algorithm ported operation by operation (identical masks and depths, colours within one
+level: tests/geometry/test_pullpush_c.py), one pose at a time per thread, ``torch.get_num_threads()`` threads, 4-5x
+faster than the torch code on 300k points into 25 poses (benchmarks/bench_splat.py). ``RENDER_KERNEL_ENV``
+(``DYNAREND_RENDER_KERNEL=torch``) selects the torch code, which stays the reference and the CUDA path.
+
 The mask is True exactly where the output shows a point; ``rgb`` and ``depth`` are 0 elsewhere.
 """
 
@@ -102,6 +108,7 @@ _CHUNK_POINTS = {"cpu": 1 << 23, "cuda": 1 << 27}  # point projections of the po
 #: ``dynarend_data.geometry._pullpush_c`` when it imports, else torch), ``c`` (the C kernel, an error if it is not
 #: built) or ``torch`` (the torch reference, as on CUDA).
 RENDER_KERNEL_ENV = "DYNAREND_RENDER_KERNEL"
+_C_MAX_LEVELS = 14  # the C kernel's pyramid depth limit (max_radius_px up to 8192); deeper pyramids run in torch
 
 
 @dataclass(frozen=True)
@@ -355,7 +362,7 @@ def render_points(
         if isinstance(radii, np.ndarray):
             radii = radii[finite]
     N = pts.shape[0]
-    kernel = _c_kernel() if _c_kernel_wanted(radii, pullpush, dev) else None
+    kernel = _c_kernel() if _c_kernel_wanted(radii, pullpush, dev, max_radius_px) else None
     if kernel is not None:
         res = _render_pullpush_c(
             kernel, pts, cols, radii, intrinsics, T, near, depth_tolerance, max_radius_px, trim_boundary, blend
@@ -419,10 +426,12 @@ def render_points(
     return SplatResult(rgb, depth.cpu().numpy(), mask.cpu().numpy())
 
 
-def _c_kernel_wanted(radii: np.ndarray | float | None, pullpush: bool, dev: torch.device) -> bool:
-    """Whether a render may use the C kernel: ``method="pullpush"`` with splatting, on the CPU."""
+def _c_kernel_wanted(radii: np.ndarray | float | None, pullpush: bool, dev: torch.device, max_radius_px: float) -> bool:
+    """Whether a render may use the C kernel: ``method="pullpush"`` with splatting, on the CPU, at most 14 levels."""
+    from dynarend_data.geometry.pullpush import pullpush_levels
+
     splat = radii is None or isinstance(radii, np.ndarray) or radii > 0
-    return pullpush and splat and dev.type == "cpu"
+    return pullpush and splat and dev.type == "cpu" and pullpush_levels(max_radius_px) <= _C_MAX_LEVELS
 
 
 def _c_kernel() -> Any:

@@ -64,14 +64,16 @@ def _differences(ref: SplatResult, out: SplatResult) -> dict[str, float]:
 
 
 def test_the_extension_is_built_and_used_by_default(monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
     from dynarend_data.geometry import (
         _pullpush_c,  # type: ignore[attr-defined]  # fails when the build is missing
         splat,
     )
 
     assert _pullpush_c.VERSION == 1
-    src = Path(splat.__file__).with_name("_pullpush_c.c")  # in a source checkout (an editable install)
-    if src.exists():
+    src = Path(splat.__file__).with_name("_pullpush_c.c")
+    if (Path(splat.__file__).parents[2] / ".git").exists():  # a source checkout (an editable install)
         assert Path(_pullpush_c.__file__).stat().st_mtime >= src.stat().st_mtime, (
             f"{_pullpush_c.__file__} is older than {src}: rebuild it with `.venv/bin/pip install -e . --no-deps`"
         )
@@ -79,6 +81,10 @@ def test_the_extension_is_built_and_used_by_default(monkeypatch: pytest.MonkeyPa
     assert splat._c_kernel() is _pullpush_c
     monkeypatch.setenv(RENDER_KERNEL_ENV, "torch")
     assert splat._c_kernel() is None
+    cpu = torch.device("cpu")
+    assert splat._c_kernel_wanted(0.01, True, cpu, 8.0) and not splat._c_kernel_wanted(0.0, True, cpu, 8.0)
+    assert not splat._c_kernel_wanted(0.01, False, cpu, 8.0)  # the footprint splat has no C kernel
+    assert not splat._c_kernel_wanted(0.01, True, cpu, 1e5)  # 18 pyramid levels: the torch code
     monkeypatch.setenv(RENDER_KERNEL_ENV, "fast")
     with pytest.raises(GeometryError, match=f"{RENDER_KERNEL_ENV}: expected 'auto', 'c' or 'torch', found 'fast'"):
         render_points(np.zeros((1, 3)), np.zeros((1, 3), np.uint8), K64, np.eye(4), method="pullpush")
