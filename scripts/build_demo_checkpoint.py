@@ -5,8 +5,8 @@
 
 Episodes: the demo's generator settings (``dynarend_data.demo.DEMO_SYNTH``: pick-and-place, 2 fixed + 1 wrist
 camera, 320x240, 10 s) with seeds 1..N (the demo's episode is seed 0: it stays held out), through the demo's
-ingest -> keyframe -> augment -> records settings. Training: ``configs/train_tiny.yaml`` (with the demo's 16 + 8 + 8
-samples per ray and 64 rays per view) on every sample (``holdout_every 0``) in stages (``--steps``, each from the
+ingest -> keyframe -> augment -> records settings. Training: ``configs/train_tiny.yaml`` (16 + 8 + 8 samples per ray
+and 64 rays per view, set here too) on every sample (``holdout_every 0``) in stages (``--steps``, each from the
 last's weights), CPU, one thread, deterministic algorithms, fixed seeds: the same code gives the same bytes.
 The asset is the final ``model.safetensors`` and a ``state.json`` without paths, times or optimiser state; the
 script prints the sha256 of both.
@@ -25,7 +25,8 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_ASSET = ROOT / "dynarend_data" / "assets" / "demo_tiny"
-#: Model fields over ``configs/train_tiny.yaml``'s and its rays per view (128 there).
+#: Model fields and rays per view of the build (``configs/train_tiny.yaml``'s since 2026-12-20; kept explicit so that
+#: the shipped bytes do not depend on that file).
 MODEL = {"coarse_samples": 16, "fine_depth_samples": 8, "fine_uniform_samples": 8}
 RAYS_PER_VIEW = 64
 

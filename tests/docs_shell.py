@@ -59,7 +59,7 @@ _SMALL_TRAIN = {"model": {"coarse_samples": 8, "fine_depth_samples": 4, "fine_un
 #: the files (configs, jobs) the work folder holds in place of the repository's, with the settings replaced and why
 #: (the commands read sizes from them, not from options)
 SMALL_FILES = {
-    "configs/train_tiny.yaml": (_SMALL_TRAIN, "batch 4 of 128 rays per view, 64 samples per ray: 10 s a step on a CPU"),
+    "configs/train_tiny.yaml": (_SMALL_TRAIN, "600 steps of batch 4: minutes on a CPU"),
     "configs/finetune_tiny.yaml": (_SMALL_TRAIN, "as train_tiny.yaml (finetuning starts from its checkpoint)"),
     "pipelines/demo.yaml": (
         {"synthetic.scene": {"duration_s": 2.0, "width": 64, "height": 48, "camera_rate_hz": 4.0,

@@ -18,8 +18,9 @@ def default_job() -> Any:
     from dynarend_data.formats.train import TrainJob
     from dynarend_data.train.config import LossWeights, TrainConfig
 
-    return TrainJob(preset="tiny", train=TrainConfig(
-        phase="pretrain", steps=600, batch_size=4, lr=0.002, warmup_steps=20, rays_per_view=128,
+    model = {"coarse_samples": 16, "fine_depth_samples": 8, "fine_uniform_samples": 8}
+    return TrainJob(preset="tiny", model=model, train=TrainConfig(
+        phase="pretrain", steps=600, batch_size=4, lr=0.002, warmup_steps=20, rays_per_view=64,
         losses=LossWeights(termination=0.01), log_every=25, eval_every=100, eval_samples=8, checkpoint_every=100,
         device="auto"))
 

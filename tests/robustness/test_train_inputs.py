@@ -230,5 +230,7 @@ def test_train_without_config_uses_the_tiny_preset() -> None:
     tiny = TrainJob.load(Path(__file__).resolve().parents[2] / "configs" / "train_tiny.yaml")
     job = default_job()
     assert job == tiny
-    assert (job.train.batch_size, job.train.steps, job.train.rays_per_view) == (4, 600, 128)
+    assert (job.train.batch_size, job.train.steps, job.train.rays_per_view) == (4, 600, 64)
+    cfg = job.model_cfg()
+    assert (cfg.coarse_samples, cfg.fine_depth_samples, cfg.fine_uniform_samples) == (16, 8, 8)
     assert job.train.losses.termination == pytest.approx(0.01)
