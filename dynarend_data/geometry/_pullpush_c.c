@@ -231,12 +231,12 @@ static inline float tol(const Params *p, float zl, int level) {
 }
 
 /* Pass 1 (_zbuffer, centred): per pixel the most central point of the front depth layer. */
-INLINE void zbuffer(const Params *p, const float *M, Work *w) {
+INLINE void zbuffer_impl(const Params *p, const float *M, Work *w, const int fidx) {
     const int W = p->W, H = p->H;
     const float A00 = M[0], A01 = M[1], A02 = M[2], b0 = M[3];
     const float A10 = M[4], A11 = M[5], A12 = M[6], b1 = M[7];
     const float A20 = M[8], A21 = M[9], A22 = M[10], b2 = M[11];
-    const float near = p->near, Wf = (float)W + 1.0f, Hf = (float)H + 1.0f;
+    const float near = p->near, Wf = (float)W + 1.0f, Hf = (float)H + 1.0f, Wfl = (float)W;
     uint64_t *keys = w->keys; /* H * W + 1: the last slot takes the points that are not drawn */
     int32_t *bpix = w->bpix;
     uint32_t *bhigh = w->bhigh;
@@ -260,7 +260,9 @@ INLINE void zbuffer(const Params *p, const float *M, Work *w) {
             uint32_t zb;
             memcpy(&zb, &hz, sizeof(zb));
             bhigh[j] = (uint32_t)(int32_t)(d2 * 262144.0f) + (zb & ~(uint32_t)0x1ffff);
-            bpix[j] = in ? (vi - 1) * W + (ui - 1) : none;
+            /* SSE2 has no 32-bit integer multiply: the pixel index in float, exact below 2^24 pixels */
+            const int32_t q = fidx ? (int32_t)(((float)vi - 1.0f) * Wfl + ((float)ui - 1.0f)) : (vi - 1) * W + (ui - 1);
+            bpix[j] = in ? q : none;
         }
         /* branch-free scatter-min of the 64-bit keys */
         for (int j = 0; j < n; j++) {
@@ -286,6 +288,13 @@ INLINE void pack(int n, const uint8_t *restrict mask, const float *restrict zo, 
             out_rgb[3 * o + c] = (uint8_t)(int32_t)(r * m);
         }
     }
+}
+
+static void zbuffer(const Params *p, const float *M, Work *w) {
+    if ((size_t)p->H * p->W < ((size_t)1 << 24))
+        zbuffer_impl(p, M, w, 1);
+    else
+        zbuffer_impl(p, M, w, 0);
 }
 
 /* Pull-push fill with radii (pullpush_fill), then trim (_outline) and blend (blend_samples), into the outputs. */
