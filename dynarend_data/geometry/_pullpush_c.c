@@ -3,16 +3,18 @@
  *
  * A faithful port of the torch reference in dynarend_data/geometry/splat.py (_zbuffer(centred=True), _pullpush,
  * _outline) and dynarend_data/geometry/pullpush.py (pullpush_fill with radii, blend_samples): same keys, same
- * tolerances, same float32 arithmetic in the same order where that order is known (torch's BLAS projection, its
- * bilinear kernel and its vectorised exp round a few results differently, by an ulp). See those modules for the
- * method; the comments here only name the step each loop ports.
+ * tolerances, same float32 arithmetic in the same order (the projection as torch's baddbmm: ((b + a0 x) + a1 y) +
+ * a2 z; no FMA: built with -ffp-contract=off), so the z-buffers, masks and depths are identical; torch's bilinear and
+ * vectorised exp kernels round a few colours differently by an ulp (one level after rounding, now and then). See
+ * those modules for the method; the comments here only name the step each loop ports.
  *
- * One call renders poses [f0, f1) with the GIL released; Python runs one call per thread on a share of the poses.
- * Arguments come through the buffer protocol (no numpy headers): points as float32 SoA x[], y[], z[] (the
- * projection's contiguous loads) and as (N, 8) float32 records x, y, z, radius, RGB bytes (+ a pad byte), 3 pads
- * (the per-pixel gather of the winners: one cache line per point, not five misses), per pose a float32 3 x 4 matrix [A | b] (pixel-from-base projection with
- * the principal point + 1.5 as in _zbuffer: A p + b = ((u + 1.5) z, (v + 1.5) z, z)); outputs rgb uint8 (F, H, W, 3), depth
- * float32 (F, H, W), mask bool (F, H, W), written for the poses rendered.
+ * One call renders poses [f0, f1) with the GIL released; Python runs one call per thread on a share of the poses
+ * (no OpenMP: torch ships its own runtime). Arguments come through the buffer protocol (no numpy headers): points
+ * as float32 SoA x[], y[], z[] (the projection's contiguous loads) and as (N, 8) float32 records x, y, z, radius,
+ * RGB bytes + a pad byte, 3 pads (the per-pixel gather of the winners: one cache line per point, not five misses;
+ * records() fills them); per pose a float32 3 x 4 matrix [A | b], the pixel-from-base projection with the principal
+ * point + 1.5 as in _zbuffer (A p + b = ((u + 1.5) z, (v + 1.5) z, z)); outputs rgb uint8 (F, H, W, 3), depth
+ * float32 (F, H, W) and mask bool (F, H, W), written for the poses rendered.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -69,7 +71,8 @@ static void work_free(Work *w, int levels) {
     }
     free(w->mean_a); free(w->mean_b); free(w->valid_a); free(w->valid_b); free(w->fr_a); free(w->fr_b);
     free(w->zlim); free(w->zbehind); free(w->cover); free(w->okc); free(w->filled); free(w->du); free(w->dv);
-    free(w->mask); free(w->zo); free(w->ro); free(w->rgbo); free(w->acc); free(w->blended); free(w->outl); free(w->bpix); free(w->bhigh);
+    free(w->mask); free(w->zo); free(w->ro); free(w->rgbo); free(w->acc); free(w->blended); free(w->outl);
+    free(w->bpix); free(w->bhigh);
 }
 
 static int work_alloc(Work *w, const Params *p) {
@@ -110,8 +113,8 @@ static int work_alloc(Work *w, const Params *p) {
     w->bpix = malloc(BLOCK * sizeof(int32_t));
     w->bhigh = malloc(BLOCK * sizeof(uint32_t));
     ok &= w->mean_a && w->mean_b && w->valid_a && w->valid_b && w->fr_a && w->fr_b && w->zlim && w->zbehind &&
-          w->cover && w->okc && w->filled && w->du && w->dv && w->mask && w->zo && w->ro && w->rgbo && w->acc && w->blended &&
-          w->outl && w->bpix && w->bhigh;
+          w->cover && w->okc && w->filled && w->du && w->dv && w->mask && w->zo && w->ro && w->rgbo && w->acc &&
+          w->blended && w->outl && w->bpix && w->bhigh;
     return ok;
 }
 
@@ -298,7 +301,8 @@ static void zbuffer(const Params *p, const float *M, Work *w) {
 }
 
 /* Pull-push fill with radii (pullpush_fill), then trim (_outline) and blend (blend_samples), into the outputs. */
-static void render_pose(const Params *p, const float *M, Work *w, uint8_t *out_rgb, float *out_depth, uint8_t *out_mask) {
+static void render_pose(const Params *p, const float *M, Work *w, uint8_t *out_rgb, float *out_depth,
+                        uint8_t *out_mask) {
     const int W = p->W, H = p->H, L = p->levels;
     const int s = 1 << L;
     const int Hp = (H + s - 1) / s * s, Wp = (W + s - 1) / s * s;
@@ -581,7 +585,8 @@ PyDoc_STRVAR(render_doc,
              "render(x, y, z, records, mats, out_rgb, out_depth, out_mask, width, height, f, near, "
              "depth_tolerance, max_radius_px, levels, trim, blend, f0, f1)\n\n"
              "Render poses [f0, f1) with the pull-push method into the output buffers (GIL released).\n"
-             "x, y, z: float32 (N); records: float32 (N, 8) x, y, z, radius, RGB bytes, pads; mats: float32 (F, 3, 4); out_rgb uint8 (F, H, W, 3), "
+             "x, y, z: float32 (N); records: float32 (N, 8) x, y, z, radius, RGB bytes, pads; mats: float32 "
+             "(F, 3, 4); out_rgb uint8 (F, H, W, 3), "
              "out_depth float32 (F, H, W), out_mask bool (F, H, W); depth_tolerance < 0: none.");
 
 static PyObject *render(PyObject *self, PyObject *args) {
@@ -600,7 +605,8 @@ static PyObject *render(PyObject *self, PyObject *args) {
                      "found %d, %d, %d", W, H, levels);
         goto done;
     }
-    if (!(check(&bx, N * 4, "x") && check(&by, N * 4, "y") && check(&bz, N * 4, "z") && check(&bc, N * 32, "records") && check(&bm, F * 48, "mats") && check(&orgb, F * HW * 3, "out_rgb") &&
+    if (!(check(&bx, N * 4, "x") && check(&by, N * 4, "y") && check(&bz, N * 4, "z") && check(&bc, N * 32, "records") &&
+          check(&bm, F * 48, "mats") && check(&orgb, F * HW * 3, "out_rgb") &&
           check(&odep, F * HW * 4, "out_depth") && check(&omask, F * HW, "out_mask")))
         goto done;
     if (N >= ((Py_ssize_t)1 << 31) || f0 < 0 || f1 > F || f0 > f1) {
@@ -634,8 +640,50 @@ done:
     return res;
 }
 
+PyDoc_STRVAR(records_doc,
+             "records(x, y, z, radii, colors, out, i0, i1)\n\n"
+             "Fill rows [i0, i1) of the (N, 8) float32 records of render(): x, y, z, radius, RGB bytes + a 0 byte, 3 "
+             "zeros (GIL released). x, y, z, radii: float32 (N); colors: uint8 (N, 3).");
+
+static PyObject *records(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer bx, by, bz, br, bc, bo;
+    Py_ssize_t i0, i1;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*w*nn", &bx, &by, &bz, &br, &bc, &bo, &i0, &i1)) return NULL;
+    PyObject *res = NULL;
+    const Py_ssize_t N = bx.len / 4;
+    if (!(check(&bx, N * 4, "x") && check(&by, N * 4, "y") && check(&bz, N * 4, "z") && check(&br, N * 4, "radii") &&
+          check(&bc, N * 3, "colors") && check(&bo, N * 32, "out")))
+        goto done;
+    if (i0 < 0 || i1 > N || i0 > i1) {
+        PyErr_Format(PyExc_ValueError, "_pullpush_c.records: expected 0 <= i0 <= i1 <= %zd, found %zd, %zd", N, i0, i1);
+        goto done;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    const float *x = bx.buf, *y = by.buf, *z = bz.buf, *r = br.buf;
+    const uint8_t *c = bc.buf;
+    float *o = bo.buf;
+    for (Py_ssize_t i = i0; i < i1; i++) {
+        float *rec = o + 8 * i;
+        const uint32_t rgb = (uint32_t)c[3 * i] | ((uint32_t)c[3 * i + 1] << 8) | ((uint32_t)c[3 * i + 2] << 16);
+        rec[0] = x[i];
+        rec[1] = y[i];
+        rec[2] = z[i];
+        rec[3] = r[i];
+        memcpy(rec + 4, &rgb, sizeof(rgb));
+        rec[5] = rec[6] = rec[7] = 0.0f;
+    }
+    Py_END_ALLOW_THREADS
+    res = Py_NewRef(Py_None);
+done:
+    PyBuffer_Release(&bx); PyBuffer_Release(&by); PyBuffer_Release(&bz); PyBuffer_Release(&br);
+    PyBuffer_Release(&bc); PyBuffer_Release(&bo);
+    return res;
+}
+
 static PyMethodDef methods[] = {
     {"render", render, METH_VARARGS, render_doc},
+    {"records", records, METH_VARARGS, records_doc},
     {NULL, NULL, 0, NULL},
 };
 

@@ -484,14 +484,12 @@ def _render_pullpush_c(
     if radii is None:
         raise GeometryError("render_points: the C pull-push kernel needs point radii")  # pragma: no cover
     xyz = np.ascontiguousarray(pts.T)
+    r = np.full(N, radii, np.float32) if isinstance(radii, float) else np.ascontiguousarray(radii, np.float32)
     # per point x, y, z, radius, RGB bytes, pads: the gather of each pixel's point, 32-byte records aligned to cache
-    # lines (a record straddling two lines costs two misses)
-    buf = np.zeros(N * 8 + 16, np.float32)
+    # lines (a record straddling two lines costs two misses); filled by the extension
+    buf = np.empty(N * 8 + 16, np.float32)
     off = (-buf.ctypes.data % 64) // 4
     rec = buf[off : off + N * 8].reshape(N, 8)
-    rec[:, :3] = pts
-    rec[:, 3] = radii
-    rec[:, 4:5].view(np.uint8)[:, :3] = cols
     # The projection of the torch path (_zbuffer), as float32 [A | b] per pose.
     Kh = np.array([[K.fx, 0.0, K.cx + 1.5], [0.0, K.fy, K.cy + 1.5], [0, 0, 1]])
     R_cb = np.swapaxes(T[:, :3, :3], 1, 2)
@@ -506,15 +504,20 @@ def _render_pullpush_c(
     )  # fmt: skip
     workers = max(1, min(F, torch.get_num_threads()))
     if workers == 1:
+        kernel.records(xyz[0], xyz[1], xyz[2], r, cols, rec, 0, N)
         kernel.render(*args, 0, F)
     else:
         import itertools
         from concurrent.futures import ThreadPoolExecutor
 
-        bounds = [F * k // workers for k in range(workers + 1)]
         with ThreadPoolExecutor(workers) as pool:
-            for fut in [pool.submit(kernel.render, *args, a, b) for a, b in itertools.pairwise(bounds)]:
-                fut.result()
+            shares = [N * k // workers for k in range(workers + 1)]
+            jobs = [pool.submit(kernel.records, *xyz, r, cols, rec, a, b) for a, b in itertools.pairwise(shares)]
+            for job in jobs:
+                job.result()
+            bounds = [F * k // workers for k in range(workers + 1)]
+            for job in [pool.submit(kernel.render, *args, a, b) for a, b in itertools.pairwise(bounds)]:
+                job.result()
     return SplatResult(rgb, depth, mask)
 
 

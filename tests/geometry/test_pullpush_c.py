@@ -105,6 +105,13 @@ def test_bad_buffers_are_refused() -> None:
         _pullpush_c.render(*args[:6], depth.reshape(-1)[1:], *args[7:], 0, 1)
     with pytest.raises(ValueError, match="f1 2"):
         _pullpush_c.render(*args, 0, 2)
+    cols = np.array([[1, 2, 3], [4, 5, 6], [7, 8, 9], [10, 11, 255]], np.uint8)
+    _pullpush_c.records(x + 1, x + 2, x + 3, x + 4, cols, rec, 0, 4)
+    np.testing.assert_array_equal(rec[:, :4], np.tile([1.0, 2.0, 3.0, 4.0], (4, 1)))
+    np.testing.assert_array_equal(rec[:, 4:5].view(np.uint8), np.pad(cols, ((0, 0), (0, 1))))
+    assert not rec[:, 5:].any()
+    with pytest.raises(ValueError, match="colors: expected 12 bytes, found 9"):
+        _pullpush_c.records(x, x, x, x, cols[:3], rec, 0, 4)
 
 
 def test_c_equals_torch_on_the_synthetic_cloud(scene: Scene, monkeypatch: pytest.MonkeyPatch) -> None:
