@@ -280,16 +280,15 @@ INLINE void zbuffer_impl(const Params *p, const float *M, Work *w, const int fid
    trick on the clamped value: no libm call, so it vectorises) and clamped to 0..255. */
 INLINE void pack(int n, const uint8_t *restrict mask, const float *restrict zo, const float *restrict rgbo,
                  uint8_t *restrict out_mask, float *restrict out_depth, uint8_t *restrict out_rgb) {
+    memcpy(out_mask, mask, (size_t)n);
+    for (int o = 0; o < n; o++) out_depth[o] = (float)mask[o] * zo[o]; /* one width per loop: it vectorises */
+    for (int o = 0; o < 3 * n; o++) {
+        float r = rgbo[o];
+        r = r < 0.0f ? 0.0f : (r > 255.0f ? 255.0f : r);
+        out_rgb[o] = (uint8_t)(int32_t)((r + 12582912.0f) - 12582912.0f);
+    }
     for (int o = 0; o < n; o++) {
-        const float m = (float)mask[o];
-        out_mask[o] = mask[o];
-        out_depth[o] = m * zo[o];
-        for (int c = 0; c < 3; c++) {
-            float r = rgbo[3 * o + c];
-            r = r < 0.0f ? 0.0f : (r > 255.0f ? 255.0f : r);
-            r = (r + 12582912.0f) - 12582912.0f;
-            out_rgb[3 * o + c] = (uint8_t)(int32_t)(r * m);
-        }
+        if (!mask[o]) out_rgb[3 * o] = out_rgb[3 * o + 1] = out_rgb[3 * o + 2] = 0;
     }
 }
 
