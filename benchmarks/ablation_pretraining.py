@@ -193,8 +193,9 @@ def prepare_data(a: argparse.Namespace, st: Stages) -> dict[str, Any]:
         return {"train": s.train, "held_out": s.held_out}
 
     k, sp = st.run("split", {"up": k, "held": held}, split)
+    # the renderer of BENCHMARKS.md's table (the stage's default until 2026-12-20), so that the table reproduces
     aug_cfg = {"trajectories": a.trajectories, "frames": a.frames, "resolution": a.resolution,
-               "generator": "opencv-inpaint", "depth": "rendered"}
+               "generator": "opencv-inpaint", "depth": "rendered", "splat_method": "footprint"}
 
     def augment() -> dict[str, Any]:
         from dynarend_data.augment.stage import AugmentConfig, run_augment

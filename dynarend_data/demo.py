@@ -48,10 +48,12 @@ DEMO_RECORDS: dict[str, Any] = {"frames": "every:5", "resolution": 128, "generat
 
 
 def build_demo_records(out: Path, seeds: Sequence[int], *, synth: dict[str, Any] | None = None,
-                       log: Callable[[str], None] = print, steps: int = 5) -> list[tuple[str, Path]]:
+                       augment: dict[str, Any] | None = None, log: Callable[[str], None] = print,
+                       steps: int = 5) -> list[tuple[str, Path]]:
     """Synth -> ingest -> keyframe -> augment -> records of the demo's kind, one episode per seed, under ``out``.
 
-    ``synth`` overrides :data:`DEMO_SYNTH` fields (a shortened build); ``steps`` is the stage count the
+    ``synth`` overrides :data:`DEMO_SYNTH` fields (a shortened build), ``augment`` :data:`DEMO_AUGMENT`'s (the
+    shipped checkpoint's build pins its renderer); ``steps`` is the stage count the
     ``[i/steps]`` lines show. Returns what was made, as (description, path) pairs; the records (``out/records``)
     last.
     """
@@ -83,7 +85,7 @@ def build_demo_records(out: Path, seeds: Sequence[int], *, synth: dict[str, Any]
 
     log(f"[4/{steps}] augment: fused cloud per keyframe, perturbed-pose trajectories (<= 30 deg), warped views "
         f"+ masks at 256x256, holes filled by opencv-inpaint, depth completed by 'rendered'")
-    aug = run_augment(AugmentConfig(**DEMO_AUGMENT), out / "dataset")
+    aug = run_augment(AugmentConfig(**{**DEMO_AUGMENT, **(augment or {})}), out / "dataset")
     log(f"      {aug.summary()}")
 
     log(f"[5/{steps}] records: WebDataset shards, one sample per 5th frame (points, target views at t and at the "

@@ -29,6 +29,9 @@ DEFAULT_ASSET = ROOT / "dynarend_data" / "assets" / "demo_tiny"
 #: the shipped bytes do not depend on that file).
 MODEL = {"coarse_samples": 16, "fine_depth_samples": 8, "fine_uniform_samples": 8}
 RAYS_PER_VIEW = 64
+#: Augment fields over the demo's: the renderer the shipped asset was built with (the stage's default until
+#: 2026-12-20), so that the build still gives its bytes.
+AUGMENT = {"splat_method": "footprint"}
 
 
 def sha256(path: Path) -> str:
@@ -58,7 +61,7 @@ def build(asset: Path, work: Path, *, seeds: list[int], stages: list[int], synth
         shutil.rmtree(work)
     t0 = time.perf_counter()
     if records is None:
-        records = build_demo_records(work, seeds, synth=synth, log=log)[-1][1]
+        records = build_demo_records(work, seeds, synth=synth, augment=AUGMENT, log=log)[-1][1]
     t_data = time.perf_counter() - t0
     base = TrainJob.load(ROOT / "configs" / "train_tiny.yaml")
     prev: Path | None = first_run

@@ -258,9 +258,10 @@ def add_augment(p: argparse.ArgumentParser) -> None:
                         "0,-1,0 when the base frame is a camera's optical frame, as in camera-only recordings; "
                         "0,-1,0 for a y-down world)")
     p.add_argument("--voxel-size", type=float, default=0.005, help="voxel size of the fused cloud in m (0 = off)")
-    p.add_argument("--splat-method", choices=("footprint", "pullpush"), default="footprint",
-                   help="renderer of the warped views: footprint splat (default, best quality) or z-buffer + "
-                        "pull-push hole filling (2.5x faster, 0.5 dB lower PSNR; BENCHMARKS.md)")
+    p.add_argument("--splat-method", choices=("footprint", "pullpush"), default="pullpush",
+                   help="renderer of the warped views: z-buffer + pull-push hole filling (default; 123 vs 17 views/s "
+                        "on 2 cores, PSNR -0.04 dB) or footprint splats (fewer holes in close-ups seen from the "
+                        "side, more coverage below 128 px; BENCHMARKS.md)")
     p.add_argument("--layout", choices=("default", "see3d"), default="default",
                    help="see3d: also write See3D's input layout (ref + warp_NN.png + mask_NN.png)")
     p.add_argument("--seed", type=int, default=0)

@@ -70,7 +70,8 @@ class AugmentConfig(Frozen):
     splat_radius: float | Literal["auto"] = Field("auto", description="world-space splat radius (m) or 'auto'")
     max_splat_px: float = Field(4.0, gt=0, le=16, description="largest splat radius in pixels")
     splat_method: Literal["footprint", "pullpush"] = Field(
-        "footprint", description="hole filling of the renderer: footprint splats, or the faster pull-push pyramid")
+        "pullpush", description="hole filling of the renderer: the pull-push pyramid (default; its C kernel is 7x "
+        "faster end to end), or footprint splats (the default before 2026-12-20)")
     workspace: WorkspaceSetting = Field(
         "auto", description="crop box of the fused cloud: 'auto' (fitted to the first keyframe, or the PerAct box "
         "when the scene lies in it), 'peract', or bounds [[x0, y0, z0], [x1, y1, z1]] (base frame, metres)")
@@ -135,7 +136,7 @@ class AugmentConfig(Frozen):
         skip = {"on_error", "device", *_PLUGIN_FIELDS}
         if self.up is None or tuple(self.up) == (0.0, 0.0, 1.0):
             skip.add("up")
-        if self.splat_method == "footprint":  # the default: trajectories made before the option are still current
+        if self.splat_method == "footprint":  # the first default: trajectories made before the option stay current
             skip.add("splat_method")
         return config_hash(self.model_dump(mode="json", exclude=skip))
 

@@ -55,7 +55,9 @@ instead of the footprints' neighbourhood loops (several times faster than the fo
 poses). On the synthetic truth (tests/geometry/test_splat_pullpush.py) its PSNR is within 0.05 dB of the
 footprint's (34.32 vs 34.36 dB, 9 poses of a 30-degree trajectory) with more coverage, and a close-up from the front
 camera has fewer holes (0.0007 vs 0.0089), but a close-up from the left shoulder has 1.8x the footprint's (0.020 vs
-0.011, along outlines seen at a grazing angle), so the footprint splat stays the default.
+0.011, along outlines seen at a grazing angle). ``render_points`` keeps ``"footprint"`` as its default (the API's
+first behaviour); the augment stage defaults to ``"pullpush"`` (``AugmentConfig.splat_method``), 7x faster end to
+end on the CPU with the C kernel below.
 
 On the CPU, ``method="pullpush"`` runs the C extension ``dynarend_data.geometry._pullpush_c`` when it is built (by
 ``pip install -e .``): the same algorithm ported operation by operation (identical masks and depths, colours within one
@@ -318,7 +320,7 @@ def render_points(
             (:mod:`dynarend_data.geometry.pullpush`: a depth-aware pull-push pyramid over the z-buffer, several
             times faster; the radii bound its fill reach and widen its surface tolerance). Measured on the synthetic
             truth (tests/geometry/test_splat_pullpush.py) it matches the footprint's PSNR (-0.05 dB) but leaves more
-            holes in a close-up from the side, so it is not the default.
+            holes in a close-up from the side. The augment stage's default.
 
     Returns:
         The rendered ``rgb``, ``depth`` and ``mask``, numpy on the host.

@@ -16,7 +16,9 @@ from validate_helpers import edit_json
 from dynarend_data.augment.stage import AugmentConfig, run_augment
 from dynarend_data.validate.run import validate
 
-SMALL = dict(trajectories=2, frames=3, resolution=32)
+# The footprint splat: the scenes' coverage levels (0.03, 0.17, > 0.3) were set with it. Pull-push, the stage's
+# default, covers less at 32x32 (0.08 / 0.37 for near with peract / auto, against 0.17 / 0.60; BENCHMARKS.md).
+SMALL = dict(trajectories=2, frames=3, resolution=32, splat_method="footprint")
 PERACT_BOX = "x [-0.3, 0.7], y [-0.5, 0.5], z [0.6, 1.6] m"
 
 
