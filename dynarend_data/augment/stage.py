@@ -197,6 +197,10 @@ def _rng(seed: int, episode: str, keyframe: int, trajectory: int) -> np.random.G
     return np.random.default_rng([seed, zlib.crc32(episode.encode()), keyframe, trajectory])
 
 
+#: Writer threads of the augment stage (PNG encoding overlapped with rendering).
+_WRITERS = 2
+
+
 def _save_png(path: Path, image: np.ndarray) -> None:
     import cv2
 
@@ -434,7 +438,9 @@ def _augment_keyframe(
         report.mask_coverage.append(job.result())
         report.written += 1
 
-    with ThreadPoolExecutor(1, thread_name_prefix="augment-writer") as writer:
+    # Two writer threads: PNG encoding (cv2 releases the GIL) of one trajectory took longer than rendering the next
+    # (pull-push on the CPU: 78 ms per 25 views), so one writer left a core idle; outputs do not depend on the order.
+    with ThreadPoolExecutor(_WRITERS, thread_name_prefix="augment-writer") as writer:
         pending: deque[Future[float]] = deque()
         for t in todo:
             rng = _rng(cfg.seed, reader.id, k, t)
@@ -447,7 +453,7 @@ def _augment_keyframe(
             if not np.isfinite(res.depth).all():  # pragma: no cover - the renderer guarantees it
                 raise AugmentError("the renderer produced non-finite depth")
             pending.append(writer.submit(publish, t, res, base, crop, K_r, traj))
-            while len(pending) >= 2 or (pending and pending[0].done()):
+            while len(pending) > _WRITERS or (pending and pending[0].done()):
                 collect(pending.popleft())
         while pending:
             collect(pending.popleft())
