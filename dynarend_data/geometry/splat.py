@@ -389,13 +389,9 @@ def render_points(
             if isinstance(radii, np.ndarray)
             else torch.full((N,), float(radii), device=dev)
         )
-        # Pixel-from-base projection per pose; the principal point carries +0.5 (rounding to the nearest pixel
-        # centre is a floor) and +1 (the one-pixel border of pass 1).
-        Kh = np.array([[intrinsics.fx, 0.0, intrinsics.cx + 1.5], [0.0, intrinsics.fy, intrinsics.cy + 1.5], [0, 0, 1]])
-        R_cb = np.swapaxes(T[:, :3, :3], 1, 2)
-        t_cb = -(R_cb @ T[:, :3, 3:])
-        A = torch.from_numpy(Kh @ R_cb).to(dev, torch.float32)
-        b = torch.from_numpy(Kh @ t_cb).to(dev, torch.float32)
+        A_np, b_np = _projection(intrinsics, T)
+        A = torch.from_numpy(A_np).to(dev, torch.float32)
+        b = torch.from_numpy(b_np).to(dev, torch.float32)
         ctx = _Ctx(intrinsics, near, depth_tolerance, max_radius_px, blend)
         kind = "cuda" if dev.type == "cuda" else "cpu"
         chunk = max(1, min(F, _CHUNK_PIXELS[kind] // (H * W), _CHUNK_POINTS[kind] // N))
@@ -426,6 +422,18 @@ def render_points(
             mask[f0:f1] = hit
     rgb = np.ascontiguousarray(rgba.cpu().numpy().view(np.uint8).reshape(F, H, W, 4)[..., :3])
     return SplatResult(rgb, depth.cpu().numpy(), mask.cpu().numpy())
+
+
+def _projection(K: CameraIntrinsics, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel-from-base projection ``(A (F, 3, 3), b (F, 3, 1))`` float64 per pose ``T_base_cam``.
+
+    ``A = K' R_cam_base``, ``b = K' t_cam_base``; the principal point of ``K'`` carries +0.5 (rounding to the
+    nearest pixel centre is a floor) and +1 (the one-pixel border of pass 1). Both kernels cast it to float32.
+    """
+    Kh = np.array([[K.fx, 0.0, K.cx + 1.5], [0.0, K.fy, K.cy + 1.5], [0, 0, 1]])
+    R_cb = np.swapaxes(T[:, :3, :3], 1, 2)
+    t_cb = -(R_cb @ T[:, :3, 3:])
+    return Kh @ R_cb, Kh @ t_cb
 
 
 def _c_kernel_wanted(radii: np.ndarray | float | None, pullpush: bool, dev: torch.device, max_radius_px: float) -> bool:
@@ -493,12 +501,8 @@ def _render_pullpush_c(
     off = (-buf.ctypes.data % 64) // 4
     rec = buf[off : off + N * 8].reshape(N, 8)
     # The projection of the torch path (_zbuffer), as float32 [A | b] per pose.
-    Kh = np.array([[K.fx, 0.0, K.cx + 1.5], [0.0, K.fy, K.cy + 1.5], [0, 0, 1]])
-    R_cb = np.swapaxes(T[:, :3, :3], 1, 2)
-    t_cb = -(R_cb @ T[:, :3, 3:])
-    mats = np.ascontiguousarray(
-        np.concatenate([(Kh @ R_cb).astype(np.float32), (Kh @ t_cb).astype(np.float32)], axis=2)
-    )
+    A, b = _projection(K, T)
+    mats = np.ascontiguousarray(np.concatenate([A.astype(np.float32), b.astype(np.float32)], axis=2))
     args = (
         xyz[0], xyz[1], xyz[2], rec, mats, rgb, depth, mask, W, H, math.sqrt(K.fx * K.fy), near,
         -1.0 if depth_tolerance is None else depth_tolerance, max_radius_px, pullpush_levels(max_radius_px),

@@ -1,4 +1,8 @@
-"""render_points(method="pullpush"): quality against the synthetic generator's exact render, beside the footprint."""
+"""render_points(method="pullpush"): quality against the synthetic generator's exact render, beside the footprint.
+
+The quality bars run the torch reference here; tests/geometry/test_pullpush_c.py runs the same bars with the C kernel
+(the CPU default), so each path is checked against the truth once.
+"""
 
 from __future__ import annotations
 
@@ -8,10 +12,16 @@ import pytest
 
 from dynarend_data.errors import GeometryError
 from dynarend_data.geometry.orbit import perturbed_trajectory
-from dynarend_data.geometry.splat import render_points
+from dynarend_data.geometry.splat import RENDER_KERNEL_ENV, render_points
 
 from .test_splat import DEPTH_AGREE_M, K64, Scene, _metrics, _one_torch_thread, _plane, _truth  # noqa: F401
 from .test_splat import scene as scene
+
+
+@pytest.fixture
+def torch_kernel(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Render the pull-push with the torch reference in this test."""
+    monkeypatch.setenv(RENDER_KERNEL_ENV, "torch")
 
 
 def _trajectory_metrics(s: Scene, method: str) -> dict[str, float]:
@@ -24,6 +34,7 @@ def _trajectory_metrics(s: Scene, method: str) -> dict[str, float]:
     return out
 
 
+@pytest.mark.usefixtures("torch_kernel")
 def test_quality_against_truth_both_methods(scene: Scene) -> None:
     foot = _trajectory_metrics(scene, "footprint")
     pull = _trajectory_metrics(scene, "pullpush")
@@ -38,6 +49,7 @@ def test_quality_against_truth_both_methods(scene: Scene) -> None:
     assert pull["mean_coverage"] >= foot["mean_coverage"] + 0.01
 
 
+@pytest.mark.usefixtures("torch_kernel")
 @pytest.mark.parametrize(("base", "foot_max", "pull_max"), [("front", 0.02, 0.003), ("left_shoulder", 0.02, 0.03)])
 def test_close_up_hole_fraction_both_methods(scene: Scene, base: str, foot_max: float, pull_max: float) -> None:
     T = scene.base[base].copy()
