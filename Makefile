@@ -20,7 +20,7 @@ STAMP := $(VENV)/.installed
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml dynarend_data/geometry/_pullpush_c.c dynarend_data/model/_scatter_c.c
+$(STAMP): pyproject.toml dynarend_data/geometry/_pullpush_c.c dynarend_data/model/_triplane_c.c dynarend_data/model/_attention_c.c
 	@$(MAKE) --no-print-directory system-deps
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip

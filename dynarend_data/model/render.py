@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 - the usual name
 from torch import Tensor, nn
 
+from dynarend_data.model.kernels import sample_planes
 from dynarend_data.model.triplane import normalize_points
 
 __all__ = ["RenderHead", "RenderOutput", "composite", "pixel_rays", "ray_box", "render_rays", "sample_pdf",
@@ -62,7 +63,14 @@ def ray_box(origins: Tensor, dirs: Tensor, lo: Tensor, hi: Tensor) -> tuple[Tens
 
 
 def sample_triplane(planes: tuple[Tensor, Tensor, Tensor], xyz_norm: Tensor) -> Tensor:
-    """Bilinear features of points ``(B, P, 3)`` in ``[-1, 1]^3``, summed over the three planes -> ``(B, P, C)``."""
+    """Bilinear features of points ``(B, P, 3)`` in ``[-1, 1]^3``, summed over the three planes -> ``(B, P, C)``.
+
+    ``grid_sample`` with border padding and ``align_corners=False``; on the CPU in float32 the C kernel of
+    :func:`~dynarend_data.model.kernels.sample_planes` computes the same (gradients to the planes only).
+    """
+    fast = sample_planes(planes, xyz_norm)
+    if fast is not None:
+        return fast
     f_xy, f_xz, f_yz = planes
     x, y, z = xyz_norm.unbind(-1)
     out = None

@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812 - the usual name
 from torch import Tensor, nn
 
+from dynarend_data.model.kernels import attention
+
 __all__ = ["Attention", "Block", "Rope3", "SwiGLU", "TriplaneTransformer", "rope_sections", "triplane_positions"]
 
 
@@ -85,14 +87,14 @@ class Attention(nn.Module):
         self.q_norm: nn.Module = nn.RMSNorm(self.hd) if qk_norm else nn.Identity()
         self.k_norm: nn.Module = nn.RMSNorm(self.hd) if qk_norm else nn.Identity()
 
-    def forward(self, x: Tensor, rope: tuple[Tensor, Tensor], attn_mask: Tensor | None) -> Tensor:
-        """``x (B, T, C)``; ``rope`` = cos, sin ``(T, hd/2)``; ``attn_mask (B, 1, 1, T) bool`` (True = attend)."""
+    def forward(self, x: Tensor, rope: tuple[Tensor, Tensor], key_mask: Tensor | None) -> Tensor:
+        """``x (B, T, C)``; ``rope`` = cos, sin ``(T, hd/2)``; ``key_mask (B, T) bool`` (True = attend)."""
         B, T, C = x.shape
         q, k, v = self.qkv(x).reshape(B, T, 3, self.heads, self.hd).permute(2, 0, 3, 1, 4)
         q, k = self.q_norm(q), self.k_norm(k)
         cos, sin = rope
         q, k = Rope3.rotate(q, cos, sin), Rope3.rotate(k, cos, sin)
-        o = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
+        o = attention(q, k, v, key_mask)  # C on the CPU for narrow heads, else torch's SDPA (model/kernels.py)
         return self.proj(o.transpose(1, 2).reshape(B, T, C))
 
 
@@ -106,9 +108,9 @@ class Block(nn.Module):
         self.norm2 = nn.LayerNorm(dim)
         self.mlp = SwiGLU(dim, mlp_hidden)
 
-    def forward(self, x: Tensor, rope: tuple[Tensor, Tensor], attn_mask: Tensor | None) -> Tensor:
+    def forward(self, x: Tensor, rope: tuple[Tensor, Tensor], key_mask: Tensor | None) -> Tensor:
         """Apply the block."""
-        x = x + self.attn(self.norm1(x), rope, attn_mask)
+        x = x + self.attn(self.norm1(x), rope, key_mask)
         return x + self.mlp(self.norm2(x))
 
 
@@ -142,7 +144,6 @@ class TriplaneTransformer(nn.Module):
         pos = torch.cat([self.positions, self.positions.new_zeros(L, 3)])
         rope = self.rope.angles(pos)
         keep = torch.cat([lang_valid.new_ones(B, T), lang_valid], dim=1)
-        attn_mask = keep[:, None, None, :]
         for blk in self.blocks:
-            x = blk(x, rope, attn_mask)
+            x = blk(x, rope, keep)
         return self.norm(x[:, :T])

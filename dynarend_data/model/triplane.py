@@ -15,11 +15,10 @@ is kept for tests and inspection. Empty cells are 0.
 
 from __future__ import annotations
 
-import os
-from typing import Any
-
 import torch
 from torch import Tensor, nn
+
+from dynarend_data.model.kernels import scatter_amax
 
 __all__ = ["PointEncoder", "TriplaneMasker", "normalize_points", "plane_tokens", "points_to_triplane",
            "tokens_to_planes", "voxel_indices", "voxel_max_pool"]
@@ -56,72 +55,16 @@ class PointEncoder(nn.Module):
         return self.mlp(torch.cat([xyz_norm, rgb], dim=-1))
 
 
-#: Environment variable choosing the scatter-max kernel: ``auto`` (the C extension
-#: ``dynarend_data.model._scatter_c`` for float32 CPU tensors that need a gradient, when it is built; else torch),
-#: ``c`` (the C kernel there, an error if it is not built) or ``torch`` (``Tensor.scatter_reduce`` always).
-SCATTER_KERNEL_ENV = "DYNAREND_SCATTER_KERNEL"
-
-
-def _scatter_kernel(feats: Tensor) -> Any:
-    """The C scatter-max module when ``SCATTER_KERNEL_ENV`` and ``feats`` allow it, else None (torch)."""
-    choice = os.environ.get(SCATTER_KERNEL_ENV, "auto").strip().lower() or "auto"
-    if choice not in ("auto", "c", "torch"):
-        raise ValueError(f"{SCATTER_KERNEL_ENV}: expected 'auto', 'c' or 'torch', found {choice!r}")
-    if choice == "torch" or feats.device.type != "cpu" or feats.dtype != torch.float32:
-        return None
-    if choice == "auto" and not (feats.requires_grad and torch.is_grad_enabled()):
-        return None  # a forward alone: torch's one pass is as fast
-    try:
-        from dynarend_data.model import _scatter_c  # type: ignore[attr-defined]
-    except ImportError as err:
-        if choice == "c":
-            raise ImportError(f"{SCATTER_KERNEL_ENV}=c: the C extension dynarend_data.model._scatter_c is not built "
-                              f"({err}); reinstall with `pip install -e .` (needs a C compiler)") from err
-        return None
-    return _scatter_c
-
-
-class _ScatterMaxC(torch.autograd.Function):
-    """``zeros(rows, C).scatter_reduce(0, index, src, "amax", include_self=False)`` and its gradient, in C.
-
-    The same values as torch's, gradient included (ties share it as torch shares it): see ``_scatter_c.c``.
-    """
-
-    @staticmethod
-    def forward(ctx: Any, src: Tensor, index: Tensor, rows: int, kernel: Any) -> Tensor:
-        src, index = src.detach().contiguous(), index.contiguous()
-        C = src.shape[1]
-        out, cnt = src.new_empty(rows, C), src.new_empty(rows, C)
-        kernel.amax_forward(src.numpy(), index.numpy(), out.numpy(), cnt.numpy(), C)
-        ctx.save_for_backward(src, index, out, cnt)
-        ctx.kernel = kernel
-        return out
-
-    @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None, None, None]:
-        src, index, out, cnt = ctx.saved_tensors
-        g_src = torch.empty_like(src)
-        ctx.kernel.amax_backward(src.numpy(), index.numpy(), out.numpy(), cnt.numpy(),
-                                 grad.detach().contiguous().numpy(), g_src.numpy(), src.shape[1])
-        return g_src, None, None, None
-
-
 def _scatter_max(feats: Tensor, cell: Tensor, valid: Tensor, cells: int) -> Tensor:
     """Max of ``feats (B, N, C)`` per ``cell (B, N)`` in ``[0, cells)``; invalid points dropped; empty = 0.
 
-    Training on the CPU runs the C kernel (``SCATTER_KERNEL_ENV``): the same values and gradients as torch's
-    ``scatter_reduce``, whose backward is 3.5x its forward on the tiny preset (15 % of a step).
+    Training on the CPU runs the C kernel (:func:`~dynarend_data.model.kernels.scatter_amax`): the same values and
+    gradients as torch's ``scatter_reduce``, whose backward is 3.5x its forward here (15 % of a tiny step).
     """
     B, _, C = feats.shape
     flat = cell + torch.arange(B, device=cell.device).unsqueeze(1) * cells
     flat = torch.where(valid, flat, torch.full_like(flat, B * cells))  # a dump row for invalid points
-    kernel = _scatter_kernel(feats)
-    if kernel is not None:
-        out = _ScatterMaxC.apply(feats.reshape(-1, C), flat.reshape(-1), B * cells + 1, kernel)
-    else:
-        out = feats.new_zeros(B * cells + 1, C)
-        out = out.scatter_reduce(0, flat.reshape(-1, 1).expand(-1, C), feats.reshape(-1, C), reduce="amax",
-                                 include_self=False)
+    out = scatter_amax(feats.reshape(-1, C), flat.reshape(-1), B * cells + 1)
     return out[:-1].reshape(B, cells, C)
 
 
