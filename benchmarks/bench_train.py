@@ -10,6 +10,11 @@ with its evaluations and checkpoints; ``--steps`` overrides) and, beside it, the
 model's forward, losses, backward and AdamW step on batches made beforehand from the same records (no reading,
 logging, evaluation or checkpoints), with the ratio. Wall and process CPU time per step, and the load average,
 are printed (the CPU time is what a shared machine's load inflates least).
+
+``--kernels torch auto`` runs the e2e once per choice of the model's CPU kernels (``DYNAREND_ATTENTION_KERNEL`` and
+``DYNAREND_TRIPLANE_KERNEL``: ``torch`` is torch's own ops, the code before the C kernels; ``auto`` the default),
+``--repeat`` times in alternation (A B A B ...), and prints the median wall time of each and their ratio: the
+comparison this machine's drifting speed allows, in one run.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from dynarend_data.model.config import model_config
 from dynarend_data.model.dynarend import DynaRend, parameter_counts
 
 
-def _e2e(records: Path, config: Path, steps: int | None, floor_steps: int) -> None:
+def _e2e(records: Path, config: Path, steps: int | None, floor_steps: int) -> float:
     from dynarend_data.formats.train import TrainJob
     from dynarend_data.train import loop
     from dynarend_data.train.data import BatchStream
@@ -75,6 +80,27 @@ def _e2e(records: Path, config: Path, steps: int | None, floor_steps: int) -> No
     print(f"floor (bare forward + losses + backward + AdamW on {len(batches)} pre-made batches, {floor_steps} "
           f"steps): {f_wall:.3f} s/step wall, {f_cpu:.3f} s/step CPU; load {os.getloadavg()[0]:.1f}")
     print(f"ratio train() / floor: {wall / rep.steps / f_wall:.2f} wall, {cpu / rep.steps / f_cpu:.2f} CPU")
+    return wall
+
+
+def _compare(records: Path, config: Path, steps: int | None, floor_steps: int, kernels: list[str],
+             repeat: int) -> None:
+    """``_e2e`` per kernel choice, ``repeat`` rounds in alternation; the median wall of each and the ratios."""
+    import statistics
+
+    walls: dict[str, list[float]] = {k: [] for k in kernels}
+    for r in range(repeat):
+        for k in kernels:
+            for env in ("DYNAREND_ATTENTION_KERNEL", "DYNAREND_TRIPLANE_KERNEL"):
+                os.environ[env] = k
+            print(f"--- kernels {k}, round {r + 1}/{repeat}")
+            walls[k].append(_e2e(records, config, steps, floor_steps))
+    med = {k: statistics.median(v) for k, v in walls.items()}
+    base = kernels[0]
+    for k in kernels:
+        runs = ", ".join(f"{w:.1f}" for w in walls[k])
+        print(f"kernels {k}: train() median {med[k]:.1f} s over {len(walls[k])} ({runs})"
+              + ("" if k == base else f"; {med[k] / med[base]:.2f}x of {base}"))
 
 
 def main() -> None:
@@ -88,11 +114,17 @@ def main() -> None:
     ap.add_argument("--e2e", type=Path, default=None, metavar="RECORDS", help="time train() on these records")
     ap.add_argument("--config", type=Path, default=Path(__file__).resolve().parents[1] / "configs/train_tiny.yaml")
     ap.add_argument("--floor-steps", type=int, default=30)
+    ap.add_argument("--kernels", nargs="+", choices=("torch", "c", "auto"), default=None,
+                    help="--e2e once per choice of the model's CPU kernels, the first the baseline")
+    ap.add_argument("--repeat", type=int, default=1, help="rounds of --kernels, in alternation")
     a = ap.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
     if a.e2e is not None:
-        _e2e(a.e2e, a.config, a.steps, a.floor_steps)
+        if a.kernels:
+            _compare(a.e2e, a.config, a.steps, a.floor_steps, a.kernels, a.repeat)
+        else:
+            _e2e(a.e2e, a.config, a.steps, a.floor_steps)
         return
     a.steps = a.steps or 5
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")

@@ -49,17 +49,26 @@ ATTENTION_KERNEL_ENV = "DYNAREND_ATTENTION_KERNEL"
 ATTENTION_MAX_HEAD_DIM = 32
 
 
-def c_kernel(env: str, module: str) -> Any:
-    """The C extension ``dynarend_data.model.<module>`` unless ``env`` says ``torch`` or (``auto``) it is not built.
-
-    Raises:
-        ValueError: ``env`` holds another word.
-        ImportError: ``env`` says ``c`` and the extension is not built.
-    """
+def _choice(env: str) -> str:
+    """The word in ``env``: ``auto`` (also when unset or empty), ``c`` or ``torch``; ValueError for another."""
     choice = os.environ.get(env, "auto").strip().lower() or "auto"
     if choice not in ("auto", "c", "torch"):
         raise ValueError(f"{env}: expected 'auto', 'c' or 'torch', found {choice!r}")
-    if choice == "torch":
+    return choice
+
+
+def c_kernel(env: str, module: str, *, applies: bool = True) -> Any:
+    """The C extension ``dynarend_data.model.<module>``, or None for torch's op.
+
+    None when ``env`` says ``torch``, when the op's inputs are not ones the kernel takes (``applies`` False: CUDA,
+    another dtype), or (under ``auto``) when the extension is not built.
+
+    Raises:
+        ValueError: ``env`` holds another word.
+        ImportError: ``env`` says ``c``, the kernel applies, and the extension is not built.
+    """
+    choice = _choice(env)
+    if choice == "torch" or not applies:
         return None
     try:
         return importlib.import_module(f"dynarend_data.model.{module}")
@@ -96,16 +105,10 @@ class _ScatterAmaxC(torch.autograd.Function):
 
 def _scatter_wanted(src: Tensor) -> Any:
     """The C scatter module for ``src`` (float32 on the CPU; under ``auto`` only when a gradient is needed)."""
-    if src.device.type != "cpu" or src.dtype != torch.float32:
-        c_kernel(TRIPLANE_KERNEL_ENV, "_triplane_c")  # still refuse a bad word in the variable
-        return None
-    kernel = c_kernel(TRIPLANE_KERNEL_ENV, "_triplane_c")
-    if kernel is None:
-        return None
-    if os.environ.get(TRIPLANE_KERNEL_ENV, "auto").strip().lower() in ("", "auto") and not (
-            src.requires_grad and torch.is_grad_enabled()):
-        return None  # a forward alone: torch's single pass is as fast
-    return kernel
+    applies = src.device.type == "cpu" and src.dtype == torch.float32
+    if applies and _choice(TRIPLANE_KERNEL_ENV) == "auto" and not (src.requires_grad and torch.is_grad_enabled()):
+        applies = False  # a forward alone: torch's single pass is as fast
+    return c_kernel(TRIPLANE_KERNEL_ENV, "_triplane_c", applies=applies)
 
 
 def scatter_amax(src: Tensor, index: Tensor, rows: int) -> Tensor:
@@ -163,11 +166,9 @@ def sample_planes(planes: tuple[Tensor, Tensor, Tensor], xyz_norm: Tensor) -> Te
         xyz_norm: ``(B, P, 3)`` points in ``[-1, 1]^3``; no gradient flows to them.
     """
     f_xy = planes[0]
-    if f_xy.device.type != "cpu" or any(p.dtype != torch.float32 for p in planes) or xyz_norm.dtype != torch.float32 \
-            or xyz_norm.requires_grad or f_xy.shape[2] != f_xy.shape[3]:
-        c_kernel(TRIPLANE_KERNEL_ENV, "_triplane_c")  # still refuse a bad word in the variable
-        return None
-    kernel = c_kernel(TRIPLANE_KERNEL_ENV, "_triplane_c")
+    applies = f_xy.device.type == "cpu" and all(p.dtype == torch.float32 for p in planes) \
+        and xyz_norm.dtype == torch.float32 and not xyz_norm.requires_grad and f_xy.shape[2] == f_xy.shape[3]
+    kernel = c_kernel(TRIPLANE_KERNEL_ENV, "_triplane_c", applies=applies)
     if kernel is None:
         return None
     cl = [p.permute(0, 2, 3, 1) for p in planes]  # (B, n, n, C): the tokens' layout
@@ -211,9 +212,9 @@ def attention(q: Tensor, k: Tensor, v: Tensor, key_mask: Tensor | None) -> Tenso
     ``torch.nn.functional.scaled_dot_product_attention``.
     """
     B, _, T, D = q.shape
-    kernel = c_kernel(ATTENTION_KERNEL_ENV, "_attention_c")
-    if kernel is not None and q.device.type == "cpu" and q.dtype == k.dtype == v.dtype == torch.float32 \
-            and D <= ATTENTION_MAX_HEAD_DIM:
+    applies = q.device.type == "cpu" and q.dtype == k.dtype == v.dtype == torch.float32 and D <= ATTENTION_MAX_HEAD_DIM
+    kernel = c_kernel(ATTENTION_KERNEL_ENV, "_attention_c", applies=applies)
+    if kernel is not None:
         km = key_mask if key_mask is not None else torch.ones(B, T, dtype=torch.bool)
         out: Tensor = _AttentionC.apply(q, k, v, km, kernel)
         return out
