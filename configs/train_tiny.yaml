@@ -1,5 +1,6 @@
 # dynarend train RECORDS --config configs/train_tiny.yaml --out runs/tiny
-# The tiny preset: the paper's structure, narrow enough to train on a CPU in minutes (600 steps: ~2 min on 2 cores).
+# The tiny preset: the paper's structure, narrow enough to train on a CPU in minutes (600 steps: 97-120 s on 2 cores
+# with the model's C kernels, 195 s with torch's ops; BENCHMARKS.md, Trainer speed).
 format: dynarend.train
 format_version: 1
 preset: tiny

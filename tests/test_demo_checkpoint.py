@@ -16,9 +16,10 @@ ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "build_demo_checkpoint.py"
 
 #: Held-out PSNR minus the constant-colour baseline measured on the test's episode (seed 0, 4 s, 6 samples) for the
-#: shipped checkpoint (300 + 450 + 450 + 900 steps; BENCHMARKS.md): +0.11 dB (21.42 vs 21.31 dB); the assertion asks
-#: for half of it. After 300 / 750 / 1200 steps it was -0.33 / -0.14 / -0.05 dB: a thin gain, not a wide one.
-MEASURED_GAIN_DB = 0.11
+#: shipped checkpoint (300 + 450 + 450 + 900 steps, rebuilt 2026-12-20 with the model's C kernels; BENCHMARKS.md):
+#: +0.34 dB (21.64 vs 21.31 dB); the assertion asks for half of it. After 300 / 750 / 1200 steps it was -0.33 /
+#: -0.17 / -0.16 dB, and the build before (torch's kernels) ended at +0.11 dB: a thin gain, not a wide one.
+MEASURED_GAIN_DB = 0.34
 
 
 def test_shipped_checkpoint_loads_and_is_small():
@@ -55,7 +56,7 @@ def test_shipped_checkpoint_beats_the_constant_colour_on_a_held_out_episode(held
     m = held_out_metrics
     assert m["samples"] == 6
     assert m["psnr"] - m["psnr_constant"] > MEASURED_GAIN_DB / 2, m
-    assert m["depth_absrel"] < 0.08, m  # measured 0.049
+    assert m["depth_absrel"] < 0.08, m  # measured 0.038 (0.049 for the build before)
 
 
 @pytest.mark.slow

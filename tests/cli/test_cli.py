@@ -103,7 +103,7 @@ def test_demo_runs_and_reports(tmp_path):
     assert m, r.stdout[-2000:]
     assert float(m.group(1)) > 12.0 and float(m.group(2)) < 0.5  # 20 steps: far from converged, but learning
     # the final line: the shipped checkpoint on the demo's episode, which it never saw, against the flat colour
-    # (measured 21.51 vs 21.30 dB; tests/test_demo_checkpoint.py asserts the margin)
+    # (measured 21.75 vs 21.30 dB; tests/test_demo_checkpoint.py asserts the margin)
     last = r.stdout.strip().splitlines()[-1]
     h = re.fullmatch(r"held-out PSNR ([0-9.]+) dB on an episode the model never saw .*, vs ([0-9.]+) dB for the best "
                      r"constant colour per view: the model renders unseen views better than their average colour", last)
