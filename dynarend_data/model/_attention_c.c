@@ -75,9 +75,10 @@ INLINE float hmax(vf v) {
     return s;
 }
 
-/* exp(x) for x <= 0 (scores minus their row max or lse); lanes below -87 (masked keys: -inf) give exactly 0. */
+/* exp(x) for x <= 0 (scores minus their row max or lse); lanes below -87 (masked keys: -inf) give exactly 0, NaN
+ * lanes stay NaN (a NaN in q or k makes the output NaN, as in torch). */
 INLINE vf vexp(vf x) {
-    const vi keep = x >= vset(-87.0f);
+    const vi keep = ~(x < vset(-87.0f));
     x = (vf)(((vi)x & keep) | ((vi)vset(-87.0f) & ~keep));
     const vf n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f; /* round(x / ln 2) */
     vf r = x - n * 0.693359375f;
@@ -270,9 +271,10 @@ static int check(Py_buffer *b, Py_ssize_t n, const char *fn, const char *name) {
 
 static int check_shape(const char *fn, Py_ssize_t B, Py_ssize_t H, Py_ssize_t T, Py_ssize_t D, Py_ssize_t p0,
                        Py_ssize_t p1, int threads) {
-    if (B <= 0 || H <= 0 || T <= 0 || D <= 0 || T > (1 << 24) || D > 4096 || p0 < 0 || p1 > B * H || p0 > p1 ||
-        threads < 1) {
-        PyErr_Format(PyExc_ValueError, "_attention_c.%s: expected B, H, T, D > 0 (T < 2**24, D <= 4096), 0 <= p0 "
+    if (B <= 0 || H <= 0 || T <= 0 || D <= 0 || T > (1 << 24) || D > 4096 || D * (T + VL) > (1 << 30) || p0 < 0 ||
+        p1 > B * H || p0 > p1 || threads < 1) { /* D * Tp indexes the transposed K and V in int */
+        PyErr_Format(PyExc_ValueError, "_attention_c.%s: expected B, H, T, D > 0 (T < 2**24, D <= 4096, D T < 2**30), "
+                     "0 <= p0 "
                      "<= p1 <= B * H and threads >= 1, found B %zd, H %zd, T %zd, D %zd, p0 %zd, p1 %zd, threads %d",
                      fn, B, H, T, D, p0, p1, threads);
         return 0;

@@ -176,6 +176,7 @@ done:
 typedef struct {
     int64_t off[4]; /* corner offsets in floats: nw, ne, sw, se (row-major n x n cells of C) */
     float w[4];     /* weights; 0 for a corner outside the plane */
+    int ok[4];      /* the corner lies on the plane (torch reads and writes only those) */
 } Taps;
 
 /* grid_sample's bilinear taps, align_corners=False, padding_mode="border": the unnormalised, clipped index of the
@@ -183,17 +184,21 @@ typedef struct {
 static inline void taps(float r, float c, int n, Py_ssize_t C, Taps *t) {
     float iy = ((r + 1.0f) * (float)n - 1.0f) * 0.5f, ix = ((c + 1.0f) * (float)n - 1.0f) * 0.5f;
     const float hi = (float)(n - 1);
-    iy = iy < 0.0f ? 0.0f : (iy > hi ? hi : iy); /* border: clip (NaN stays NaN, as in torch: then no tap) */
-    ix = ix < 0.0f ? 0.0f : (ix > hi ? hi : ix);
+    /* border: clip to [0, n - 1]; a NaN becomes 0, as torch's vectorised CPU kernel gives */
+    iy = iy > 0.0f ? iy : 0.0f;
+    iy = iy < hi ? iy : hi;
+    ix = ix > 0.0f ? ix : 0.0f;
+    ix = ix < hi ? ix : hi;
     const float fy0 = floorf(iy), fx0 = floorf(ix);
     const int y0 = (int)fy0, x0 = (int)fx0;
     const float dy = iy - fy0, dx = ix - fx0;
     const float w[4] = {(1.0f - dx) * (1.0f - dy), dx * (1.0f - dy), (1.0f - dx) * dy, dx * dy};
     const int ys[4] = {y0, y0, y0 + 1, y0 + 1}, xs[4] = {x0, x0 + 1, x0, x0 + 1};
     for (int k = 0; k < 4; k++) {
-        const int ok = iy == iy && ix == ix && ys[k] >= 0 && ys[k] < n && xs[k] >= 0 && xs[k] < n;
+        const int ok = ys[k] >= 0 && ys[k] < n && xs[k] >= 0 && xs[k] < n;
         t->off[k] = ok ? ((int64_t)ys[k] * n + xs[k]) * C : 0;
         t->w[k] = ok ? w[k] : 0.0f;
+        t->ok[k] = ok;
     }
 }
 
@@ -232,7 +237,7 @@ CLONES static void sample_batch_backward(float *const gplanes[3], const float *p
             Taps t;
             taps(r, cc, n, C, &t);
             for (int q = 0; q < 4; q++) {
-                if (t.w[q] == 0.0f) continue;
+                if (!t.ok[q]) continue;
                 float *gp = gplanes[k] + t.off[q];
                 const float w = t.w[q];
                 for (Py_ssize_t c = 0; c < C; c++) gp[c] += w * g[c];

@@ -166,8 +166,9 @@ def sample_planes(planes: tuple[Tensor, Tensor, Tensor], xyz_norm: Tensor) -> Te
         xyz_norm: ``(B, P, 3)`` points in ``[-1, 1]^3``; no gradient flows to them.
     """
     f_xy = planes[0]
-    applies = f_xy.device.type == "cpu" and all(p.dtype == torch.float32 for p in planes) \
-        and xyz_norm.dtype == torch.float32 and not xyz_norm.requires_grad and f_xy.shape[2] == f_xy.shape[3]
+    applies = f_xy.device.type == "cpu" and all(p.dtype == torch.float32 and p.shape == f_xy.shape for p in planes) \
+        and xyz_norm.dtype == torch.float32 and not xyz_norm.requires_grad and f_xy.shape[2] == f_xy.shape[3] \
+        and f_xy.numel() > 0 and xyz_norm.numel() > 0 and xyz_norm.shape[0] == f_xy.shape[0]
     kernel = c_kernel(TRIPLANE_KERNEL_ENV, "_triplane_c", applies=applies)
     if kernel is None:
         return None
@@ -212,7 +213,8 @@ def attention(q: Tensor, k: Tensor, v: Tensor, key_mask: Tensor | None) -> Tenso
     ``torch.nn.functional.scaled_dot_product_attention``.
     """
     B, _, T, D = q.shape
-    applies = q.device.type == "cpu" and q.dtype == k.dtype == v.dtype == torch.float32 and D <= ATTENTION_MAX_HEAD_DIM
+    applies = q.device.type == "cpu" and q.dtype == k.dtype == v.dtype == torch.float32 \
+        and D <= ATTENTION_MAX_HEAD_DIM and q.numel() > 0 and q.shape == k.shape == v.shape
     kernel = c_kernel(ATTENTION_KERNEL_ENV, "_attention_c", applies=applies)
     if kernel is not None:
         km = key_mask if key_mask is not None else torch.ones(B, T, dtype=torch.bool)

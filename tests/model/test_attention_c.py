@@ -149,3 +149,15 @@ def test_bad_buffers_are_refused() -> None:
         _attention_c.forward(x, x, x, m, x.copy(), lse, 1, 1, 4, 6, 0.4, 0, 2, 1)
     with pytest.raises(ValueError, match="threads 0"):
         _attention_c.backward(x, x, x, m, x, lse, x, x.copy(), x.copy(), x.copy(), 1, 1, 4, 6, 0.4, 0, 1, 0)
+
+
+def test_nan_propagates_and_empty_batches_fall_back_as_torch(monkeypatch: pytest.MonkeyPatch) -> None:
+    q, k, v, grad = _case(1, 2, 5, 12, seed=7)
+    k[0, 0, 3, 0] = float("nan")  # one key of one head
+    got_t = _attend("torch", q, k, v, None, grad, monkeypatch)[0]
+    got_c = _attend("c", q, k, v, None, grad, monkeypatch)[0]
+    assert torch.equal(torch.isnan(got_c), torch.isnan(got_t)) and torch.isnan(got_c[0, 0]).all()
+    torch.testing.assert_close(got_c[0, 1], got_t[0, 1], rtol=1e-5, atol=1e-6)
+    e = torch.zeros(0, 2, 5, 12)
+    monkeypatch.setenv(ATTENTION_KERNEL_ENV, "c")
+    assert kernels.attention(e, e, e, None).shape == (0, 2, 5, 12)

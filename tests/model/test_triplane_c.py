@@ -183,3 +183,20 @@ def test_sampling_falls_back_to_torch_where_it_does_not_apply(monkeypatch: pytes
     assert sample_planes(tuple(p.double() for p in planes), pts.detach().double()) is None  # type: ignore[arg-type]
     monkeypatch.setenv(TRIPLANE_KERNEL_ENV, "torch")
     assert sample_planes(planes, pts.detach()) is None
+
+
+def test_nan_points_and_empty_batches_as_torch(monkeypatch: pytest.MonkeyPatch) -> None:
+    planes = _planes(1, 3, 4, seed=2)
+    pts = torch.tensor([[[float("nan"), 0.2, -0.4], [0.1, float("nan"), float("inf")], [float("-inf"), 0.0, 0.5]]])
+    from dynarend_data.model.render import sample_triplane
+
+    monkeypatch.setenv(TRIPLANE_KERNEL_ENV, "torch")
+    ref = sample_triplane(planes, pts)  # forward only: torch 2.13's CPU grid_sample backward crashes on a NaN point
+    got_c = _sample("c", planes, pts, torch.ones(1, 3, 4), monkeypatch)
+    torch.testing.assert_close(got_c[0], ref, rtol=1e-6, atol=1e-6)  # a NaN clips to 0 as in torch
+    for g in got_c[1:]:  # each point spreads weight 1 per channel over each plane
+        assert torch.isfinite(g).all() and abs(float(g.sum()) - 3 * 4) < 1e-5
+    from dynarend_data.model.kernels import sample_planes
+
+    monkeypatch.setenv(TRIPLANE_KERNEL_ENV, "c")
+    assert sample_planes(_planes(1, 3, 4, seed=0), torch.zeros(1, 0, 3)) is None  # empty: torch's op
