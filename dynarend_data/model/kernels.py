@@ -191,7 +191,7 @@ class _AttentionC(torch.autograd.Function):
         arrays = (q.numpy(), k.numpy(), v.numpy(), km.numpy(), out.numpy(), lse.numpy())
         kernel.forward(*arrays, B, H, T, D, scale, 0, B * H, torch.get_num_threads())
         ctx.save_for_backward(q, k, v, km, out, lse)
-        ctx.kernel = kernel
+        ctx.kernel, ctx.scale = kernel, scale
         return out
 
     @staticmethod
@@ -202,7 +202,7 @@ class _AttentionC(torch.autograd.Function):
         g = grad.detach().contiguous()
         arrays = (q.numpy(), k.numpy(), v.numpy(), km.numpy(), out.numpy(), lse.numpy(), g.numpy(), dq.numpy(),
                   dk.numpy(), dv.numpy())
-        ctx.kernel.backward(*arrays, B, H, T, D, D**-0.5, 0, B * H, torch.get_num_threads())
+        ctx.kernel.backward(*arrays, B, H, T, D, ctx.scale, 0, B * H, torch.get_num_threads())
         return dq, dk, dv, None, None
 
 

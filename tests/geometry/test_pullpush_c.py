@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from c_extensions import assert_built_and_fresh
 
 from dynarend_data.errors import GeometryError
 from dynarend_data.geometry.cameras import CameraIntrinsics
@@ -71,12 +72,7 @@ def test_the_extension_is_built_and_used_by_default(monkeypatch: pytest.MonkeyPa
         splat,
     )
 
-    assert _pullpush_c.VERSION == 1
-    src = Path(splat.__file__).with_name("_pullpush_c.c")
-    if (Path(splat.__file__).parents[2] / ".git").exists():  # a source checkout (an editable install)
-        assert Path(_pullpush_c.__file__).stat().st_mtime >= src.stat().st_mtime, (
-            f"{_pullpush_c.__file__} is older than {src}: rebuild it with `.venv/bin/pip install -e . --no-deps`"
-        )
+    assert_built_and_fresh(_pullpush_c, Path(splat.__file__).with_name("_pullpush_c.c"))
     monkeypatch.delenv(RENDER_KERNEL_ENV, raising=False)
     assert splat._c_kernel() is _pullpush_c
     monkeypatch.setenv(RENDER_KERNEL_ENV, "torch")

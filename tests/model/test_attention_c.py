@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F  # noqa: N812 - the usual name
+from c_extensions import assert_built_and_fresh
 
 from dynarend_data.model import kernels
 from dynarend_data.model.kernels import ATTENTION_KERNEL_ENV, ATTENTION_MAX_HEAD_DIM
@@ -41,12 +42,7 @@ def _case(B: int, H: int, T: int, D: int, seed: int) -> tuple[torch.Tensor, ...]
 def test_the_extension_is_built_and_chosen_for_narrow_heads(monkeypatch: pytest.MonkeyPatch) -> None:
     from dynarend_data.model import _attention_c  # type: ignore[attr-defined]  # fails when the build is missing
 
-    assert _attention_c.VERSION == 1
-    src = Path(kernels.__file__).with_name("_attention_c.c")
-    if (Path(kernels.__file__).parents[2] / ".git").exists():  # a source checkout (an editable install)
-        assert Path(_attention_c.__file__).stat().st_mtime >= src.stat().st_mtime, (
-            f"{_attention_c.__file__} is older than {src}: rebuild it with `.venv/bin/pip install -e . --no-deps`"
-        )
+    assert_built_and_fresh(_attention_c, Path(kernels.__file__).with_name("_attention_c.c"))
     monkeypatch.delenv(ATTENTION_KERNEL_ENV, raising=False)
     assert kernels.c_kernel(ATTENTION_KERNEL_ENV, "_attention_c") is _attention_c
     calls = []
@@ -115,27 +111,9 @@ def test_threads_give_the_same_bits_and_runs_repeat(monkeypatch: pytest.MonkeyPa
 
 
 def test_a_training_step_of_the_model_is_close_with_either_kernel(monkeypatch: pytest.MonkeyPatch) -> None:
-    from dynarend_data.model.config import model_config
-    from dynarend_data.model.dynarend import DynaRend
+    from .test_model import assert_one_step_close_with_either_kernel
 
-    from .test_model import _batch
-
-    cfg = model_config("tiny", coarse_samples=8, fine_depth_samples=4, fine_uniform_samples=4)
-    batch = _batch(cfg, N=500)
-    grads = {}
-    for kernel in ("torch", "c"):
-        monkeypatch.setenv(ATTENTION_KERNEL_ENV, kernel)
-        torch.manual_seed(0)
-        model = DynaRend(cfg)
-        out = model(batch, mode="pretrain", generator=torch.Generator().manual_seed(1))
-        loss = torch.stack([o.rgb.square().sum() + o.depth.sum() for br in ("t", "k") for o in out[br]
-                            if o is not None]).sum()
-        loss.backward()
-        grads[kernel] = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
-    assert grads["c"].keys() == grads["torch"].keys()
-    for name, gt in grads["torch"].items():
-        torch.testing.assert_close(grads["c"][name], gt, rtol=1e-3, atol=1e-6 * float(gt.abs().max()) + 1e-9,
-                                   msg=name)
+    assert_one_step_close_with_either_kernel(ATTENTION_KERNEL_ENV, monkeypatch)
 
 
 def test_bad_buffers_are_refused() -> None:

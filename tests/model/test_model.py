@@ -38,6 +38,27 @@ def _batch(cfg, B=2, N=300, R=8, seed=0):
                 action_pos=LO + torch.rand(B, 3, generator=g) * (HI - LO), proprio=torch.tensor([[1.0], [-1.0]])[:B])
 
 
+def assert_one_step_close_with_either_kernel(env: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """One pretraining forward + backward of the tiny model with ``env`` = torch and = c: the same gradients within
+    float32 rounding (tests/model/test_attention_c.py, test_triplane_c.py)."""
+    cfg = model_config("tiny", coarse_samples=8, fine_depth_samples=4, fine_uniform_samples=4)
+    batch = _batch(cfg, N=500)
+    grads = {}
+    for kernel in ("torch", "c"):
+        monkeypatch.setenv(env, kernel)
+        torch.manual_seed(0)
+        model = DynaRend(cfg)
+        out = model(batch, mode="pretrain", generator=torch.Generator().manual_seed(1))
+        loss = torch.stack([o.rgb.square().sum() + o.depth.sum() for br in ("t", "k") for o in out[br]
+                            if o is not None]).sum()
+        loss.backward()
+        grads[kernel] = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+    assert grads["c"].keys() == grads["torch"].keys() and "point_encoder.mlp.0.weight" in grads["c"]
+    for name, gt in grads["torch"].items():
+        torch.testing.assert_close(grads["c"][name], gt, rtol=1e-3, atol=1e-6 * float(gt.abs().max()) + 1e-9,
+                                   msg=name)
+
+
 def test_gradient_reaches_every_parameter_in_both_phases():
     cfg = model_config("tiny", semantic_dim=4, coarse_samples=8, fine_depth_samples=4, fine_uniform_samples=4)
     model = DynaRend(cfg)

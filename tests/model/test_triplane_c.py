@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from c_extensions import assert_built_and_fresh
 
 from dynarend_data.model import kernels, triplane
 from dynarend_data.model.kernels import TRIPLANE_KERNEL_ENV
@@ -34,12 +35,7 @@ def _run(kernel: str, feats: torch.Tensor, cell: torch.Tensor, valid: torch.Tens
 def test_the_extension_is_built_and_chosen_for_training(monkeypatch: pytest.MonkeyPatch) -> None:
     from dynarend_data.model import _triplane_c  # type: ignore[attr-defined]  # fails when the build is missing
 
-    assert _triplane_c.VERSION == 1
-    src = Path(kernels.__file__).with_name("_triplane_c.c")
-    if (Path(kernels.__file__).parents[2] / ".git").exists():  # a source checkout (an editable install)
-        assert Path(_triplane_c.__file__).stat().st_mtime >= src.stat().st_mtime, (
-            f"{_triplane_c.__file__} is older than {src}: rebuild it with `.venv/bin/pip install -e . --no-deps`"
-        )
+    assert_built_and_fresh(_triplane_c, Path(kernels.__file__).with_name("_triplane_c.c"))
     monkeypatch.delenv(TRIPLANE_KERNEL_ENV, raising=False)
     x = torch.zeros(2, 3, requires_grad=True)
     assert kernels._scatter_wanted(x) is _triplane_c
@@ -68,7 +64,8 @@ def test_c_equals_torch_bit_for_bit_with_ties_zeros_and_empty_cells(seed: int, t
     feats[:, 200:260] = feats[:, 140:200]
     feats[:, 260:300] = -0.0
     feats[:, 300:320] = -torch.rand(B, 20, C, generator=g)  # negative maxima next to zeros
-    cell = torch.randint(0, cells - 5, (B, N), generator=g)  # the last 5 cells stay empty
+    cell = torch.randint(0, cells - 6, (B, N), generator=g)  # the last 5 cells stay empty
+    cell[:, 260:320] = cells - 6  # a cell of zeros, negative zeros and negatives only: its maximum is a zero
     valid = torch.rand(B, N, generator=g) > 0.2
     grad = torch.randn(B, cells, C, generator=g)
     grad[0, :3] = 0.0
@@ -76,8 +73,13 @@ def test_c_equals_torch_bit_for_bit_with_ties_zeros_and_empty_cells(seed: int, t
     o_c, g_c = _run("c", feats, cell, valid, cells, grad, monkeypatch)
     assert torch.equal(_bits(o_c), _bits(o_t))
     assert torch.equal(_bits(g_c), _bits(g_t))
-    tied = (g_t != 0) & (g_t.abs() < grad.abs().max())
-    assert tied.any() and (o_t[:, -5:] == 0).all()  # the cases under test occur
+    # the cases under test occur: maxima shared by several points (each gets a fraction of its cell's gradient),
+    # maxima of exactly 0 (torch also counts the zero it scatters into) and empty cells
+    idx = cell.unsqueeze(-1).expand(-1, -1, C)
+    shared = valid.unsqueeze(-1) & (g_t != 0) & (g_t != grad.gather(1, idx))
+    assert shared.sum() > 100, int(shared.sum())
+    assert (valid.unsqueeze(-1) & (feats == 0) & (o_t.gather(1, idx) == 0)).any()
+    assert (o_t[:, -5:] == 0).all()
 
 
 def test_c_equals_torch_with_nan_features(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -91,27 +93,9 @@ def test_c_equals_torch_with_nan_features(monkeypatch: pytest.MonkeyPatch) -> No
 
 
 def test_a_training_step_of_the_model_with_either_kernel(monkeypatch: pytest.MonkeyPatch) -> None:
-    from dynarend_data.model.config import model_config
-    from dynarend_data.model.dynarend import DynaRend
+    from .test_model import assert_one_step_close_with_either_kernel
 
-    from .test_model import _batch
-
-    cfg = model_config("tiny", coarse_samples=8, fine_depth_samples=4, fine_uniform_samples=4)
-    batch = _batch(cfg, N=500)
-    grads = {}
-    for kernel in ("torch", "c"):
-        monkeypatch.setenv(TRIPLANE_KERNEL_ENV, kernel)
-        torch.manual_seed(0)
-        model = DynaRend(cfg)
-        out = model(batch, mode="pretrain", generator=torch.Generator().manual_seed(1))
-        loss = torch.stack([o.rgb.square().sum() + o.depth.sum() for br in ("t", "k") for o in out[br]
-                            if o is not None]).sum()
-        loss.backward()
-        grads[kernel] = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
-    assert grads["c"].keys() == grads["torch"].keys() and "point_encoder.mlp.0.weight" in grads["c"]
-    for name, gt in grads["torch"].items():  # the sampling is not bit for bit torch's
-        torch.testing.assert_close(grads["c"][name], gt, rtol=1e-3, atol=1e-6 * float(gt.abs().max()) + 1e-9,
-                                   msg=name)
+    assert_one_step_close_with_either_kernel(TRIPLANE_KERNEL_ENV, monkeypatch)
 
 
 def test_bad_buffers_are_refused() -> None:
