@@ -467,11 +467,12 @@ def _plan(path: Path, tmap: TopicMap, idx: _Index, opts: RosbagOptions) -> Sourc
             median_offset_ms=float(np.median(dt)), clock_offset_ms=round(offsets_ns[topic] / 1e6, 3),
         )
 
-    # ---- robot state at frame times
-    state = _robot_state(path, tmap, idx, times, reports, ref_latency)
-    # ---- camera poses
+    # ---- the base frame: one for the cameras and the end effector
     base = tmap.base_frame or _root_frame(tf, [c.frame_id for c in cams] + ([tmap.robot.ee_frame] if
                                                                               tmap.robot.ee_frame else []))
+    # ---- robot state at frame times
+    state = _robot_state(path, tmap, idx, times, reports, ref_latency, base)
+    # ---- camera poses
     has_robot = bool(idx.joint_t or idx.pose7 or idx.bools) or bool(tmap.robot.ee_frame and tmap.robot.ee_frame
                                                                      in tf.frames())
     camera_frames = {c.frame_id for c in cams}
@@ -494,8 +495,8 @@ def _plan(path: Path, tmap: TopicMap, idx: _Index, opts: RosbagOptions) -> Sourc
         if base is None or not tf.can_transform(base, cam.frame_id):
             raise IngestError(
                 f"{path}: camera {cam.name}: no transform from {base or 'the base frame'} to its frame "
-                f"{cam.frame_id!r} in /tf or /tf_static (known frames: {', '.join(sorted(tf.frames())) or 'none'}); "
-                f"pass --calib FILE or set base_frame in the topic map"
+                f"{cam.frame_id!r} in /tf or /tf_static (known frames: {', '.join(sorted(tf.frames())) or 'none'})"
+                f"{_tf_static_note(idx)}; pass --calib FILE or set base_frame in the topic map"
             )
         cam_t = np.asarray(idx.stamps[cam.rgb], np.int64)[matches[cam.rgb]]
         T_all = tf.lookup_many(base, cam.frame_id, cam_t)
@@ -746,8 +747,16 @@ def _resample_joint(tr: _JointTrack, times: np.ndarray) -> tuple[np.ndarray, np.
 
 
 def _robot_state(
-    path: Path, tmap: TopicMap, idx: _Index, times: np.ndarray, reports: dict[str, StreamReport], ref_latency: float
+    path: Path, tmap: TopicMap, idx: _Index, times: np.ndarray, reports: dict[str, StreamReport], ref_latency: float,
+    base: str | None,
 ) -> dict[str, Any]:
+    """Joint positions and velocities, end-effector pose and gripper state at the frame ``times``.
+
+    The end-effector pose from tf is looked up from ``base``, the frame the cameras are posed in, so that both are in
+    one frame. An end-effector frame that the tf tree does not connect to it (the hand-eye publisher was not
+    recorded, or a split bag's second file has no /tf_static) is an error naming both parts of the tree: a pose
+    relative to another root would be stored as if it were in the base frame.
+    """
     out: dict[str, Any] = {"joint_names": [], "joint_pos": None, "joint_vel": None, "ee_pose": None,
                            "gripper_open": None}
     r = tmap.robot
@@ -790,7 +799,9 @@ def _robot_state(
     if r.ee_pose_topic and idx.pose7:
         out["ee_pose"] = _interp_pose7(np.asarray(idx.pose_t, np.int64), np.stack(idx.pose7), times)
     elif r.ee_frame:
-        base = tmap.base_frame or _root_frame(idx.tf, [r.ee_frame]) or r.ee_frame
+        base = base or r.ee_frame
+        if base != r.ee_frame and r.ee_frame in idx.tf.frames() and not idx.tf.can_transform(base, r.ee_frame):
+            raise IngestError(_unconnected_ee(path, idx, base, r.ee_frame))
         try:
             T = idx.tf.lookup_many(base, r.ee_frame, times)
         except CalibrationError as err:
@@ -799,6 +810,24 @@ def _robot_state(
 
         out["ee_pose"] = matrix_to_pose7(T)
     return out
+
+
+def _tf_static_note(idx: _Index) -> str:
+    """Says that the recording has no /tf_static, where a missing transform may be why."""
+    if idx.counts.get("/tf_static"):
+        return ""
+    return "; the recording has no /tf_static messages (the second file of a split bag?)"
+
+
+def _unconnected_ee(path: Path, idx: _Index, base: str, ee_frame: str) -> str:
+    """The message of an end-effector frame in another part of the tf tree than the base frame."""
+    ee_root = _root_frame(idx.tf, [ee_frame])
+    where = ("it has no parent in the tree" if ee_root == ee_frame else f"it hangs from {ee_root!r}")
+    how = ("pass --calib FILE with the hand-eye result that links them, or give a topic map (--topics) whose ee_frame "
+           "is in the cameras' tree; a topic map without ee_frame ingests no end-effector pose")
+    return (f"{path}: end-effector frame {ee_frame!r} is not connected to the base frame {base!r} in /tf or "
+            f"/tf_static ({where}; the cameras hang from {base!r}){_tf_static_note(idx)}. Its pose would be relative "
+            f"to {ee_root!r} while the camera poses are relative to {base!r}; {how}")
 
 
 def _gripper_hysteresis(width: np.ndarray, delta: float) -> np.ndarray:

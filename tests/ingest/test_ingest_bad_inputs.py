@@ -143,3 +143,26 @@ def test_not_a_recording(tmp_path, capsys):
     assert_clean_failure(code, err, tmp_path / "ds", f, "not a recognised recording")
     code, err = run_ingest_cli(capsys, tmp_path / "absent", "--out", tmp_path / "ds")
     assert_clean_failure(code, err, tmp_path / "ds", "no such file")
+
+
+def test_end_effector_in_another_tf_tree_than_the_cameras(tmp_path, capsys):
+    """No hand-eye edge (base -> camera link) on /tf_static: the cameras' tree and the robot's are apart.
+
+    Before, ingest posed the cameras in the camera link's tree and the end effector in the robot's, both stored as
+    the base frame (the fused points 142 mm off in the robot frame), with exit 0.
+    """
+    ep = generate_episode(CFG)
+    base, ee = ep.meta.base_frame, ep.meta.ee_frame
+
+    def no_hand_eye(m):
+        if m.topic != "/tf_static":
+            return m
+        kept = [t for t in m.fields["transforms"] if t["header"]["frame_id"] != base]
+        return replace(m, transforms=kept)
+
+    msgs = [no_hand_eye(m) for m in build_messages(ep)]
+    bag = write_ros1(ep, tmp_path / "a.bag", messages=msgs)
+    code, err = run_ingest_cli(capsys, bag, "--out", tmp_path / "ds")
+    cam_link = f"{ep.cameras[0].name}_link"
+    assert_clean_failure(code, err, tmp_path / "ds", bag, f"end-effector frame {ee!r} is not connected to the base "
+                         f"frame {cam_link!r}", f"hangs from {base!r}", "--calib")
