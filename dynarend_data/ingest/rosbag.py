@@ -368,9 +368,12 @@ def _plan(path: Path, tmap: TopicMap, idx: _Index, opts: RosbagOptions) -> Sourc
         registration: DepthRegistration | None = None
         if ct.depth:
             dK = K
-            if ct.depth_camera_info and ct.depth_camera_info in idx.first:
+            own_info = bool(ct.depth_camera_info and ct.depth_camera_info in idx.first)
+            if own_info:
                 dK = _intrinsics(path, idx, ct.depth_camera_info, ct.depth)
             registration = _depth_registration(path, name, ct, idx, tf, frame_id, dK, K, calib_frames)
+            if not own_info and registration.source not in ("driver", "assumed_aligned"):
+                raise IngestError(_depth_without_intrinsics(path, name, ct, idx, registration))
             T_color_depth = registration.T_color_depth
             if registration.source != "assumed_aligned" and (
                     dK != K or not np.allclose(T_color_depth, np.eye(4), atol=1e-12)):
@@ -635,6 +638,24 @@ def _depth_registration(
         f"file posing frame {depth_frame!r} relative to {frame_id!r}, or assume_aligned: true on camera {name} if "
         f"the depth is already on the colour pixels"
     )
+
+
+def _depth_without_intrinsics(path: Path, name: str, ct: Any, idx: _Index, registration: DepthRegistration) -> str:
+    """The message of depth that needs registering but has no CameraInfo of its own.
+
+    Registering it with the colour intrinsics would put every depth pixel on the wrong ray (a 128x96 realsense-ros
+    layout with the depth camera_info left out: 31 mm median error, 17 % of points within 1 cm).
+    """
+    depth_frame = str(idx.first[ct.depth].header.frame_id).lstrip("/")
+    image = ct.depth.removesuffix("/compressedDepth").removesuffix("/compressed")
+    sibling = f"{image.rsplit('/', 1)[0]}/camera_info"  # image_transport's camera_info beside the image
+    why = ("the topic map names no depth_camera_info" if not ct.depth_camera_info else
+           f"its depth_camera_info {ct.depth_camera_info} has no message")
+    return (f"{path}: camera {name}: depth {ct.depth} (frame {depth_frame!r}) is not on the colour pixels "
+            f"(registered by {registration.source}: {registration.detail}), so it needs its own intrinsics, but {why}; "
+            f"expected a sensor_msgs/CameraInfo of the depth images (such as {sibling}). Record it, give "
+            f"depth_camera_info: <topic> for camera {name} in the topic map, or assume_aligned: true if the depth is "
+            f"already on the colour pixels")
 
 
 def _transform_msg(msg: Any) -> np.ndarray:

@@ -264,6 +264,26 @@ def test_unaligned_without_extrinsics_is_refused(tmp_path: Path, fmt: str) -> No
         ingest(tmp_path, rec, tmap)
 
 
+@pytest.mark.parametrize("fmt", ["ros1", "ros2-mcap"])
+def test_unaligned_depth_without_its_camera_info_is_refused(tmp_path: Path, fmt: str) -> None:
+    """Raw depth with its extrinsic but no depth camera_info: its intrinsics are unknown, so it is refused.
+
+    Before, the colour intrinsics stood in for them with exit 0 (a realsense-ros layout at 128x96: 31 mm median
+    error, 17 % of points within 1 cm).
+    """
+    layout = "realsense-ros-unaligned"
+    ep = generate_episode(cfg_of(layout))
+    rec = write(tmp_path, ep, layout, fmt, drop=("depth/camera_info",))
+    with pytest.raises(IngestError) as err:
+        ingest(tmp_path, rec)
+    msg = str(err.value)
+    ns = driver_namespace(layout, "front", 1, ros2=fmt != "ros1")[0]
+    assert f"depth {ns}/depth/image_rect_raw" in msg and "is not on the colour pixels (registered by topic" in msg
+    assert "needs its own intrinsics, but the topic map names no depth_camera_info" in msg
+    assert f"such as {ns}/depth/camera_info" in msg and "\n" not in msg
+    assert not (tmp_path / "ds").exists()
+
+
 def test_assume_aligned_accepted_when_sizes_match(tmp_path: Path) -> None:
     """Depth on the colour pixels but in a frame the tf tree does not know: refused, then accepted when the map
     says assume_aligned: true, and then stored as recorded."""
