@@ -199,7 +199,30 @@ def propose_for_recording(path: Path) -> TopicMap:
     Raises:
         IngestError: the recording cannot be opened, or has no camera or joint state topic to propose from.
     """
-    return _propose(Path(path), list_topics(Path(path)), [])
+    path = Path(path)
+    return _propose(path, list_topics(path), _tf_frames(path))
+
+
+def _tf_frames(path: Path) -> list[str]:
+    """Every frame named on /tf and /tf_static: what the proposer picks the end-effector frame from.
+
+    Ingest proposes ``ee_frame`` from these after indexing; ``--print-topics`` must propose the same, or its map,
+    saved and passed back with ``--topics``, would ingest no end-effector pose.
+
+    Raises:
+        IngestError: the recording cannot be read.
+    """
+    frames: set[str] = set()
+    try:
+        with _reader(path) as reader:
+            conns = [c for c in reader.connections if c.topic in ("/tf", "/tf_static")]
+            for conn, _, raw in reader.messages(connections=conns):
+                for tr in reader.deserialize(raw, conn.msgtype).transforms:
+                    frames.update((str(tr.header.frame_id).lstrip("/"), str(tr.child_frame_id).lstrip("/")))
+    except _read_errors() as err:
+        raise IngestError(f"{path}: cannot read the recording ({type(err).__name__}: {err})") from err
+    frames.discard("")
+    return sorted(frames)
 
 
 def _check_monotonic(path: Path, topic: str, stamps: np.ndarray) -> None:

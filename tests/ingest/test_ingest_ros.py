@@ -130,6 +130,30 @@ def test_topic_map_file_and_print_topics(tmp_path):
     assert reader.manifest.frame_rate_hz == 5.0
 
 
+@pytest.mark.parametrize("fmt", ["ros1", "mcap"])
+def test_printed_topic_map_ingests_what_ingest_proposes(tmp_path, capsys, fmt):
+    """``--print-topics`` > map.yaml, then ``--topics map.yaml``: the same episode as with no map.
+
+    Before, the printed map had no ``ee_frame`` (ingest guesses it from the tf frames, which the printer did not
+    read), so the saved map ingested no end-effector pose and the records no actions.
+    """
+    from dynarend_cli.main import main
+
+    cfg = SynthConfig(seed=3, **{**SMALL, "wrist_camera": False})
+    ep = generate_episode(cfg)
+    rec = synthesize([cfg], tmp_path / "rec", fmt).episodes[0].recording
+    assert main(["ingest", str(rec), "--print-topics"]) == 0
+    printed = capsys.readouterr().out
+    (tmp_path / "map.yaml").write_text(printed)
+    assert TopicMap.load(tmp_path / "map.yaml").robot.ee_frame == ep.meta.ee_frame
+    assert main(["ingest", str(rec), "--out", str(tmp_path / "plain")]) == 0
+    assert main(["ingest", str(rec), "--out", str(tmp_path / "mapped"), "--topics", str(tmp_path / "map.yaml")]) == 0
+    states = [EpisodeReader(next((tmp_path / d / "episodes").iterdir())).state() for d in ("plain", "mapped")]
+    assert np.isfinite(states[1]["ee_pose"]).all()
+    for key in ("t_ns", "ee_pose", "joint_pos", "gripper_open"):
+        assert np.array_equal(states[0][key], states[1][key]), key
+
+
 def test_real_kuka_joint_states_bag(tmp_path, real_fixtures):
     bag = real_fixtures / "kuka_lwr_joint_states.bag"
     report = run_ingest(IngestConfig(), [bag], tmp_path / "ds")
