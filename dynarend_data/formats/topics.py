@@ -37,6 +37,10 @@ class RobotTopics(Frozen):
     """Where the robot state comes from."""
 
     joint_states: str | None = Field(None, description="sensor_msgs/JointState topic")
+    gripper_joint_states: str | None = Field(
+        None, description="sensor_msgs/JointState topic of the gripper where its driver publishes apart "
+                          "(franka_gripper/joint_states); a joint also on joint_states is read from there"
+    )
     joints: list[str] | None = Field(None, description="arm joints to keep, in order (default: all but grippers)")
     ee_frame: str | None = Field(None, description="end-effector tf frame (pose from the tf tree)")
     ee_pose_topic: str | None = Field(None, description="geometry_msgs/PoseStamped topic instead of tf")
@@ -94,6 +98,6 @@ class TopicMap(Manifest):
         for cam in self.cameras.values():
             out |= {t for t in (cam.rgb, cam.camera_info, cam.depth, cam.depth_camera_info, cam.depth_to_color) if t}
         r = self.robot
-        out |= {t for t in (r.joint_states, r.ee_pose_topic, r.gripper_bool_topic) if t}
+        out |= {t for t in (r.joint_states, r.gripper_joint_states, r.ee_pose_topic, r.gripper_bool_topic) if t}
         out |= {t for t in (self.instruction_topic, self.keyframe_marker_topic) if t}
         return out

@@ -107,6 +107,8 @@ class _Index:
     first: dict[str, Any] = field(default_factory=dict)
     joint_t: list[int] = field(default_factory=list)
     joint_msgs: list[Any] = field(default_factory=list)
+    gripper_t: list[int] = field(default_factory=list)  # the map's gripper_joint_states topic
+    gripper_msgs: list[Any] = field(default_factory=list)
     pose_t: list[int] = field(default_factory=list)
     pose7: list[np.ndarray] = field(default_factory=list)
     bool_t: list[int] = field(default_factory=list)
@@ -141,8 +143,9 @@ def _index(path: Path, tmap: TopicMap, image_topics: set[str], extra: set[str] |
                 f"{path}: topic {missing[0]} of the topic map is not in the recording "
                 f"(expected it; found topics: {', '.join(sorted(types)) or 'none'})"
             )
-        conns = [c for c in reader.connections if c.topic in wanted]
         r = tmap.robot
+        _check_types(path, tmap, types)
+        conns = [c for c in reader.connections if c.topic in wanted]
         for conn, log_ns, raw in reader.messages(connections=conns):
             topic = conn.topic
             if topic in image_topics:
@@ -157,6 +160,10 @@ def _index(path: Path, tmap: TopicMap, image_topics: set[str], extra: set[str] |
             elif topic == r.joint_states:
                 idx.joint_t.append(_stamp(msg.header) or int(log_ns))
                 idx.joint_msgs.append(msg)
+                idx.logs.setdefault(topic, []).append(int(log_ns))
+            elif topic == r.gripper_joint_states:
+                idx.gripper_t.append(_stamp(msg.header) or int(log_ns))
+                idx.gripper_msgs.append(msg)
                 idx.logs.setdefault(topic, []).append(int(log_ns))
             elif topic == r.ee_pose_topic:
                 p, q = msg.pose.position, msg.pose.orientation
@@ -174,6 +181,28 @@ def _index(path: Path, tmap: TopicMap, image_topics: set[str], extra: set[str] |
             elif topic not in idx.first:
                 idx.first[topic] = msg
     return idx
+
+
+_JOINT_STATE = "sensor_msgs/msg/JointState"
+
+
+def _check_types(path: Path, tmap: TopicMap, types: dict[str, str]) -> None:
+    """Each mapped topic whose fields ingest reads carries the message type it reads them from."""
+    r = tmap.robot
+    expected: list[tuple[str, str | None, tuple[str, ...]]] = [
+        ("joint_states", r.joint_states, (_JOINT_STATE,)),
+        ("gripper_joint_states", r.gripper_joint_states, (_JOINT_STATE,)),
+        ("ee_pose_topic", r.ee_pose_topic, ("geometry_msgs/msg/PoseStamped",)),
+        ("gripper_bool_topic", r.gripper_bool_topic, ("std_msgs/msg/Bool",)),
+        ("instruction_topic", tmap.instruction_topic, ("std_msgs/msg/String",)),
+    ]
+    for name, cam in tmap.cameras.items():
+        expected += [(f"camera {name} camera_info", cam.camera_info, ("sensor_msgs/msg/CameraInfo",)),
+                     (f"camera {name} depth_camera_info", cam.depth_camera_info, ("sensor_msgs/msg/CameraInfo",))]
+    for field_name, topic, allowed in expected:
+        if topic and topic in types and types[topic] not in allowed:
+            raise IngestError(f"{path}: topic {topic} (the topic map's {field_name}) carries {types[topic]}; expected "
+                              f"{' or '.join(allowed)}")
 
 
 def _propose(path: Path, topic_types: dict[str, str], tf_frames: list[str]) -> TopicMap:
@@ -236,14 +265,15 @@ def _check_monotonic(path: Path, topic: str, stamps: np.ndarray) -> None:
             )
 
 
-def _check_joint_stamps(path: Path, topic: str, idx: _Index) -> None:
+def _check_joint_stamps(path: Path, topic: str, idx: _Index, gripper: bool = False) -> None:
     """The header stamps of a JointState topic must increase for each joint.
 
     Not across the topic: drivers that publish the arm and the gripper as separate messages stamp both with the same
     time (or interleave them), so only the messages that name a joint are ordered for that joint.
     """
     last: dict[str, tuple[int, int]] = {}
-    for k, (stamp, m) in enumerate(zip(idx.joint_t, idx.joint_msgs)):
+    stamps, msgs = (idx.gripper_t, idx.gripper_msgs) if gripper else (idx.joint_t, idx.joint_msgs)
+    for k, (stamp, m) in enumerate(zip(stamps, msgs)):
         for name in m.name:
             prev = last.get(str(name))
             if prev is not None and stamp <= prev[1]:
@@ -800,24 +830,37 @@ def _robot_state(
     one frame. An end-effector frame that the tf tree does not connect to it (the hand-eye publisher was not
     recorded, or a split bag's second file has no /tf_static) is an error naming both parts of the tree: a pose
     relative to another root would be stored as if it were in the base frame.
+
+    Joints come from ``joint_states`` and, where the map names one, ``gripper_joint_states`` (franka_gripper and
+    franka_ros2 publish the fingers apart); a joint on both is read from ``joint_states``.
     """
     out: dict[str, Any] = {"joint_names": [], "joint_pos": None, "joint_vel": None, "ee_pose": None,
                            "gripper_open": None}
     r = tmap.robot
-    if idx.joint_msgs:
+    if idx.joint_msgs or idx.gripper_msgs:
         topic = r.joint_states or "joint_states"
         t = np.asarray(idx.joint_t, np.int64)
-        names_all, tracks = _joint_tracks(path, topic, t, idx.joint_msgs)
+        names_all, tracks = _joint_tracks(path, topic, t, idx.joint_msgs) if idx.joint_msgs else ([], {})
+        if idx.gripper_msgs:  # the gripper's own topic: the joints joint_states does not carry
+            _check_joint_stamps(path, r.gripper_joint_states or "", idx, gripper=True)
+            gt_all = np.asarray(idx.gripper_t, np.int64)
+            g_names, g_tracks = _joint_tracks(path, r.gripper_joint_states or "", gt_all, idx.gripper_msgs)
+            added = [n for n in g_names if n not in tracks]
+            names_all = names_all + added
+            tracks = {**tracks, **{n: g_tracks[n] for n in added}}
+            if added:
+                _report_joint_topic(r.gripper_joint_states or "", idx, gt_all, times, reports, ref_latency)
         gripper = r.gripper_joints or [n for n in names_all if "finger" in n.lower() or "gripper" in n.lower()]
         arm = r.joints or [n for n in names_all if n not in gripper]
+        where = " and ".join(f"topic {x}" for x in (r.joint_states, r.gripper_joint_states) if x) or "joint states"
         missing = [n for n in arm + gripper if n not in names_all]
         if missing:
-            raise IngestError(f"{path}: topic {r.joint_states}: joint {missing[0]!r} of the topic map is not in its "
-                              f"names ({', '.join(names_all)})")
+            raise IngestError(f"{path}: {where}: joint {missing[0]!r} of the topic map is not in the names they carry "
+                              f"({', '.join(names_all)})")
         never = [n for n in arm + gripper if not len(tracks[n].t)]
         if never:
-            raise IngestError(f"{path}: topic {r.joint_states}: joint {never[0]!r} has no (finite) position in any of "
-                              f"its {len(t)} messages (expected positions for every joint it names)")
+            raise IngestError(f"{path}: {where}: joint {never[0]!r} has no (finite) position in any of "
+                              f"{len(t) + len(idx.gripper_t)} messages (expected positions for every joint named)")
         resampled = [_resample_joint(tracks[n], times) for n in arm]
         out["joint_names"] = arm
         out["joint_pos"] = np.stack([p for p, _ in resampled], 1) if arm else np.zeros((len(times), 0))
@@ -829,13 +872,8 @@ def _robot_state(
             state = _gripper_hysteresis(width, r.gripper_hysteresis_m)
             held = np.clip(np.searchsorted(gt, times, side="right") - 1, 0, len(gt) - 1)
             out["gripper_open"] = state[held]
-        logs = np.asarray(idx.logs.get(r.joint_states or "", []), np.int64)
-        offset = ref_latency - float(np.median(logs - t)) if len(logs) == len(t) and len(t) else 0.0
-        dt = np.abs(t[np.clip(np.searchsorted(t, times), 0, len(t) - 1)] - times) / 1e6
-        reports[r.joint_states or "joint_states"] = StreamReport(
-            seen=len(t), kept=len(t), dropped=0, max_offset_ms=float(dt.max()), median_offset_ms=float(np.median(dt)),
-            clock_offset_ms=round(offset / 1e6, 3),
-        )
+        if len(t):
+            _report_joint_topic(r.joint_states or "joint_states", idx, t, times, reports, ref_latency)
     if r.gripper_bool_topic and idx.bools:
         bt = np.asarray(idx.bool_t, np.int64)
         held = np.clip(np.searchsorted(bt, times, side="right") - 1, 0, len(bt) - 1)
@@ -861,6 +899,18 @@ def _tf_static_note(idx: _Index) -> str:
     if idx.counts.get("/tf_static"):
         return ""
     return "; the recording has no /tf_static messages (the second file of a split bag?)"
+
+
+def _report_joint_topic(topic: str, idx: _Index, t: np.ndarray, times: np.ndarray,
+                        reports: dict[str, StreamReport], ref_latency: float) -> None:
+    """The sync report of a JointState topic: how far its nearest stamp is from each frame, its clock offset."""
+    logs = np.asarray(idx.logs.get(topic, []), np.int64)
+    offset = ref_latency - float(np.median(logs - t)) if len(logs) == len(t) and len(t) else 0.0
+    dt = np.abs(t[np.clip(np.searchsorted(t, times), 0, len(t) - 1)] - times) / 1e6
+    reports[topic] = StreamReport(
+        seen=len(t), kept=len(t), dropped=0, max_offset_ms=float(dt.max()), median_offset_ms=float(np.median(dt)),
+        clock_offset_ms=round(offset / 1e6, 3),
+    )
 
 
 def _unconnected_ee(path: Path, idx: _Index, base: str, ee_frame: str) -> str:

@@ -257,6 +257,24 @@ def _propose_cameras(topic_types: dict[str, str]) -> dict[str, CameraTopics]:
     return dict(sorted(cameras.items()))
 
 
+GRIPPER_TOPIC_HINTS = ("gripper", "hand", "finger")
+"""Words in a JointState topic's name that say it carries the gripper alone (``/franka_gripper/joint_states``)."""
+
+
+def _joint_state_topics(joints: list[str]) -> tuple[str | None, str | None]:
+    """The arm's JointState topic and, where the driver publishes it apart, the gripper's.
+
+    The arm: ``/joint_states`` (a joint_state_publisher's merged output), else the first topic whose name is not a
+    gripper's (franka_ros without the merger: ``/franka_state_controller/joint_states``), else the first. The
+    gripper: another topic named like one (:data:`GRIPPER_TOPIC_HINTS`); joints it shares with the arm's topic are
+    read from the arm's, so a merged ``/joint_states`` beside ``/franka_gripper/joint_states`` changes nothing.
+    """
+    grippers = [t for t in joints if any(h in t.lower() for h in GRIPPER_TOPIC_HINTS)]
+    arms = [t for t in joints if t not in grippers]
+    arm = "/joint_states" if "/joint_states" in joints else (arms[0] if arms else (joints[0] if joints else None))
+    return arm, next((t for t in grippers if t != arm), None)
+
+
 def propose_topic_map(topic_types: dict[str, str], tf_frames: list[str] | None = None) -> TopicMap:
     """Guess a topic map from ``{topic: msgtype}`` (ROS2-style type names) and the tf frames seen.
 
@@ -286,8 +304,10 @@ def propose_topic_map(topic_types: dict[str, str], tf_frames: list[str] | None =
         if match:
             ee_frame = sorted(match, key=len)[0]
             break
+    arm, gripper = _joint_state_topics(joints)
     robot = RobotTopics(
-        joint_states=("/joint_states" if "/joint_states" in joints else (joints[0] if joints else None)),
+        joint_states=arm,
+        gripper_joint_states=gripper,
         ee_frame=ee_frame,
         ee_pose_topic=None if ee_frame or not poses else poses[0],
     )

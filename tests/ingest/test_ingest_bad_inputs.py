@@ -166,3 +166,16 @@ def test_end_effector_in_another_tf_tree_than_the_cameras(tmp_path, capsys):
     cam_link = f"{ep.cameras[0].name}_link"
     assert_clean_failure(code, err, tmp_path / "ds", bag, f"end-effector frame {ee!r} is not connected to the base "
                          f"frame {cam_link!r}", f"hangs from {base!r}", "--calib")
+
+
+def test_mapped_topic_of_another_message_type(tmp_path, capsys):
+    """A map's gripper_bool_topic pointing at a JointState topic: named with both types, no internal error."""
+    from dynarend_data.ingest.rosbag import propose_for_recording
+
+    bag = write_ros1(generate_episode(CFG), tmp_path / "a.bag")
+    tmap = propose_for_recording(bag)
+    robot = tmap.robot.model_copy(update={"gripper_bool_topic": "/joint_states"})
+    (tmp_path / "map.yaml").write_text(tmap.model_copy(update={"robot": robot}).to_yaml())
+    code, err = run_ingest_cli(capsys, bag, "--out", tmp_path / "ds", "--topics", tmp_path / "map.yaml")
+    assert_clean_failure(code, err, tmp_path / "ds", bag, "topic /joint_states (the topic map's gripper_bool_topic) "
+                         "carries sensor_msgs/msg/JointState; expected std_msgs/msg/Bool")

@@ -32,7 +32,7 @@ def episode() -> Any:
                                         robot_rate_hz=20.0, num_cameras=1))
 
 
-Split = Callable[[int, dict[str, Any]], list[dict[str, Any]]]
+Split = Callable[[int, dict[str, Any]], list[Any]]  # each part: the fields, or (topic, fields)
 
 
 def _subset(fields: dict[str, Any], idx: list[int]) -> dict[str, Any]:
@@ -54,7 +54,8 @@ def _ingest(episode: Any, tmp: Path, split: Split) -> dict[str, np.ndarray]:
                 yield msg
                 continue
             for part in split(k, msg.fields):
-                yield dataclasses.replace(msg, fields=part)
+                topic, fields = part if isinstance(part, tuple) else (msg.topic, part)
+                yield dataclasses.replace(msg, topic=topic, fields=fields)
             k += 1
 
     bag = write_ros1(episode, tmp / "rec.bag", messages=messages())
@@ -90,6 +91,36 @@ def test_arm_and_gripper_in_separate_messages_store_what_one_message_stores(epis
         np.testing.assert_allclose(st["joint_vel"], vel, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(split["gripper_open"], whole["gripper_open"])
     assert set(np.unique(split["gripper_open"]).tolist()) == {0, 1}  # the gripper closes and opens again
+
+
+GRIPPER_TOPIC = "/franka_gripper/joint_states"
+
+
+@pytest.mark.parametrize("arm_topic, fingers_on_arm_topic", [
+    ("/franka_state_controller/joint_states", False),  # franka_ros recorded without joint_state_publisher
+    ("/joint_states", False),  # franka_ros2: fr3 joints on /joint_states, the fingers on the gripper's topic
+    ("/joint_states", True),  # franka_ros merged /joint_states beside the gripper's own topic
+])
+def test_gripper_on_its_own_topic_stores_what_one_topic_stores(
+        episode: Any, tmp_path: Path, arm_topic: str, fingers_on_arm_topic: bool) -> None:
+    """Before, ingest read one JointState topic: the first by name (the gripper's), so the arm was dropped
+    (``joint_names: []``), or ``/joint_states`` alone, so the gripper state was unknown; both with exit 0."""
+    whole = _ingest(episode, tmp_path / "whole", lambda k, f: [f])
+
+    def split(k: int, f: dict[str, Any]) -> list[Any]:
+        arm = f if fingers_on_arm_topic else _subset(f, list(range(7)))
+        gripper = _subset(f, [7, 8])
+        if fingers_on_arm_topic:  # another copy, always open: the arm topic's values must be the ones kept
+            gripper = {**gripper, "position": np.full(2, 0.04)}
+        return [(arm_topic, arm)] + ([(GRIPPER_TOPIC, gripper)] if k % 3 == 0 or fingers_on_arm_topic else [])
+
+    st = _ingest(episode, tmp_path / "split", split)
+    np.testing.assert_array_equal(st["joint_pos"], whole["joint_pos"])
+    if fingers_on_arm_topic:
+        np.testing.assert_array_equal(st["gripper_open"], whole["gripper_open"])
+    else:  # the fingers at a third of the rate: the same open/closed state, a sample later at most
+        assert set(np.unique(st["gripper_open"]).tolist()) == {0, 1}
+        assert np.mean(st["gripper_open"] == whole["gripper_open"]) > 0.9
 
 
 def test_three_of_nine_joints_per_message_are_interpolated_per_joint(episode: Any, tmp_path: Path) -> None:

@@ -214,3 +214,23 @@ def test_two_cameras_of_one_driver(driver: str, namespaces: list[str], names: li
             assert cam.depth_to_color == f"{ns}/depth_to_color"
         else:
             assert cam.depth_to_color is None
+
+
+JS = "sensor_msgs/msg/JointState"
+
+
+@pytest.mark.parametrize(("joint_topics", "arm", "gripper"), [
+    # franka_ros (franka_control.launch): the merger's /joint_states beside both drivers' own topics
+    (["/joint_states", "/franka_state_controller/joint_states", "/franka_gripper/joint_states"],
+     "/joint_states", "/franka_gripper/joint_states"),
+    # franka_ros recorded without joint_state_publisher: the arm is not the first topic by name
+    (["/franka_state_controller/joint_states", "/franka_gripper/joint_states"],
+     "/franka_state_controller/joint_states", "/franka_gripper/joint_states"),
+    # franka_ros2 (franka_bringup): fr3 joints on /joint_states, the fingers on the gripper node's topic
+    (["/joint_states", "/franka_gripper/joint_states"], "/joint_states", "/franka_gripper/joint_states"),
+    (["/joint_states"], "/joint_states", None),
+    (["/robotiq_hand/joint_states"], "/robotiq_hand/joint_states", None),  # a gripper alone is all there is
+])
+def test_arm_and_gripper_joint_state_topics(joint_topics: list[str], arm: str, gripper: str | None) -> None:
+    tmap = propose_topic_map({t: JS for t in joint_topics})
+    assert (tmap.robot.joint_states, tmap.robot.gripper_joint_states) == (arm, gripper)
