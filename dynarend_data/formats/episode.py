@@ -59,6 +59,12 @@ class StreamSync(Frozen):
     clock_offset_ms: float = Field(
         0.0, description="constant clock offset estimated from log time - header stamp, relative to the reference"
     )
+    kind: Literal["image", "state"] | None = Field(
+        None, description="image (colour or depth) or state (joint states, poses); null where the reader did not say"
+    )
+    clock_offset_corrected: bool = Field(
+        False, description="clock_offset_ms was subtracted from the stamps before matching (clock_offsets: correct)"
+    )
 
 
 class EpisodeSource(Frozen):

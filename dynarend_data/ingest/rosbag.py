@@ -520,7 +520,8 @@ def _plan(path: Path, tmap: TopicMap, idx: _Index, opts: RosbagOptions) -> Sourc
         used = len(np.unique(matches[topic]))
         reports[topic] = StreamReport(
             seen=len(stamps), kept=used, dropped=len(stamps) - used, max_offset_ms=float(dt.max()),
-            median_offset_ms=float(np.median(dt)), clock_offset_ms=round(offsets_ns[topic] / 1e6, 3),
+            median_offset_ms=float(np.median(dt)), clock_offset_ms=round(offsets_ns[topic] / 1e6, 3), kind="image",
+            clock_offset_corrected=tmap.clock_offsets == "correct",
         )
 
     # ---- the base frame: one for the cameras and the end effector
@@ -909,7 +910,7 @@ def _report_joint_topic(topic: str, idx: _Index, t: np.ndarray, times: np.ndarra
     dt = np.abs(t[np.clip(np.searchsorted(t, times), 0, len(t) - 1)] - times) / 1e6
     reports[topic] = StreamReport(
         seen=len(t), kept=len(t), dropped=0, max_offset_ms=float(dt.max()), median_offset_ms=float(np.median(dt)),
-        clock_offset_ms=round(offset / 1e6, 3),
+        clock_offset_ms=round(offset / 1e6, 3), kind="state",
     )
 
 

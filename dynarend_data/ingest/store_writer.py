@@ -420,6 +420,8 @@ def _manifest(src: SourceEpisode, depth_scale: float, source_sha256: str) -> Epi
                     max_offset_ms=r.max_offset_ms,
                     median_offset_ms=r.median_offset_ms,
                     clock_offset_ms=r.clock_offset_ms,
+                    kind=r.kind,
+                    clock_offset_corrected=r.clock_offset_corrected,
                 )
                 for name, r in src.sync.items()
             },

@@ -78,6 +78,8 @@ class StreamReport:
     max_offset_ms: float
     median_offset_ms: float
     clock_offset_ms: float = 0.0
+    kind: str | None = None  # "image" or "state"; None where the reader does not say
+    clock_offset_corrected: bool = False
 
 
 @dataclass

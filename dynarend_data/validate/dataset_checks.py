@@ -382,9 +382,16 @@ def _check_sync(
         if s.seen and s.seen <= 1.5 * nominal and s.dropped / s.seen > cfg.max_drop_fraction:
             report.warning("sync", where, f"stream {stream}: {s.dropped} of {s.seen} messages dropped "
                            f"({s.dropped / s.seen:.0%}), expected at most {cfg.max_drop_fraction:.0%}")
-        if abs(s.clock_offset_ms) > cfg.max_clock_offset_ms:
-            report.warning("sync", where, f"stream {stream}: clock offset {s.clock_offset_ms:+.1f} ms, expected "
-                           f"within +-{cfg.max_clock_offset_ms:g} ms (ingest --clock-offsets correct fixes it)")
+        if abs(s.clock_offset_ms) > cfg.max_clock_offset_ms and not s.clock_offset_corrected:
+            head = (f"stream {stream}: clock offset {s.clock_offset_ms:+.1f} ms (from log time - header stamp, "
+                    f"against the reference camera), expected within +-{cfg.max_clock_offset_ms:g} ms")
+            if s.kind == "state":  # --clock-offsets correct shifts images only; the estimate includes latency
+                report.warning("sync", where, f"{head}. Robot state keeps its stamps (--clock-offsets correct shifts "
+                               f"images only), and the estimate cannot tell a clock offset from images arriving "
+                               f"later than the robot state: if the robot's stamps come from another clock than the "
+                               f"cameras', synchronise the clocks (chrony, PTP); if not, nothing is wrong")
+            else:
+                report.warning("sync", where, f"{head} (ingest --clock-offsets correct subtracts it before matching)")
         if s.kept + s.dropped != s.seen:
             report.warning("sync", where, f"stream {stream}: kept {s.kept} + dropped {s.dropped} != seen {s.seen}")
 

@@ -100,7 +100,11 @@ def test_realistic_recording_reports_clock_offset_and_drops(tmp_path):
     # frames exist only where both cameras have an image within half a period
     assert reader.frame_count < n_front
     # with the offset corrected, every frame pairs images of the same true instant
+    assert sync["/left_shoulder/color/image_raw"].kind == "image" and sync["/joint_states"].kind == "state"
+    assert not sync["/left_shoulder/color/image_raw"].clock_offset_corrected
     _, fixed, _ = ingest(tmp_path / "corrected", "ros1", cfg, ingest_cfg=IngestConfig(clock_offsets="correct"))
+    assert fixed.manifest.sync["/left_shoulder/color/image_raw"].clock_offset_corrected
+    assert not fixed.manifest.sync["/joint_states"].clock_offset_corrected  # robot state is never shifted
     st = fixed.state()
     gt_left = {t for (_, t, _) in [(s.index, s.t_true_ns, s.t_ns) for s in ep.frame_slots if s.camera_index == 1]}
     for i in range(0, fixed.frame_count, 5):

@@ -207,7 +207,25 @@ def test_time_sanity_warnings(dataset):
     assert len(warnings) == 3
     assert any("max offset 80.0 ms, expected at most 50.0 ms" in w for w in warnings)
     assert any("5 of 26 messages dropped" in w for w in warnings)
-    assert any("clock offset -25.0 ms" in w for w in warnings)
+    assert any("clock offset -25.0 ms" in w and "--clock-offsets correct subtracts it" in w for w in warnings)
+
+
+@pytest.mark.parametrize(("kind", "corrected", "advice"), [
+    ("image", False, "--clock-offsets correct subtracts it"),
+    ("image", True, None),  # subtracted before matching: nothing left to say
+    ("state", False, "Robot state keeps its stamps (--clock-offsets correct shifts images only)"),
+])
+def test_clock_offset_advice_follows_the_stream(dataset, kind, corrected, advice):
+    """Before, every stream's offset said that --clock-offsets correct fixes it; for joint states it changes
+    nothing (only images are shifted), and after the correction the warning stayed."""
+    ep = episode_dir(dataset)
+    edit_json(ep / "episode.json", lambda d: d["sync"]["/front/color/image_raw"].update(
+        clock_offset_ms=-25.0, kind=kind, clock_offset_corrected=corrected))
+    warnings = [w for w in messages(validate(dataset), "sync", "warning") if "clock offset" in w]
+    if advice is None:
+        assert warnings == []
+    else:
+        assert len(warnings) == 1 and advice in warnings[0]
 
 
 def test_keyframe_count_out_of_range_warns(dataset):
