@@ -51,6 +51,21 @@ def _reader(path: Path) -> Any:
     return AnyReader([Path(path)])
 
 
+def _repair_hint(path: Path) -> str:
+    """How a recording cut short (the recorder killed, the disk full) is usually repaired, by its own tools."""
+    path = Path(path)
+    if path.suffix == ".bag":
+        return f"; if the recording was cut short, `rosbag reindex {path}` rebuilds its index (it keeps a .orig.bag)"
+    if path.suffix == ".mcap" or (path.is_dir() and any(path.glob("*.mcap"))):
+        target = path if path.suffix == ".mcap" else next(path.glob("*.mcap"))
+        return (f"; if the recording was cut short, `mcap recover -o recovered.mcap {target}` writes what survives "
+                f"to a new file")
+    if path.is_dir():
+        return (f"; if the recording was cut short, sqlite3's `.recover` salvages a .db3's rows into a new file and "
+                f"`ros2 bag reindex {path}` rebuilds metadata.yaml")
+    return ""
+
+
 def _read_errors() -> tuple[type[BaseException], ...]:
     """Exceptions that mean a truncated, corrupt or unreadable recording (not a bug of ours)."""
     import sqlite3
@@ -124,7 +139,7 @@ def list_topics(path: Path) -> dict[str, str]:
         with _reader(path) as reader:
             return {c.topic: c.msgtype for c in reader.connections}
     except _read_errors() as err:
-        raise IngestError(f"{path}: cannot open the recording: {err}") from err
+        raise IngestError(f"{path}: cannot open the recording: {err}{_repair_hint(path)}") from err
 
 
 def _index(path: Path, tmap: TopicMap, image_topics: set[str], extra: set[str] | None = None) -> _Index:
@@ -259,6 +274,14 @@ def _check_monotonic(path: Path, topic: str, stamps: np.ndarray) -> None:
         bad = np.flatnonzero(np.diff(stamps) <= 0)
         if len(bad):
             i = int(bad[0])
+            zeros = int((stamps == 0).sum())
+            if stamps[i + 1] == 0:  # the publisher did not fill header.stamp: no capture time to pair by
+                raise IngestError(
+                    f"{path}: topic {topic}: {zeros} of its {len(stamps)} messages have header stamp 0 (unset by the "
+                    f"publisher), so their capture times are unknown; expected stamps that increase. Re-record with "
+                    f"the driver filling header.stamp (or rewrite the stamps from the log times, if the transport "
+                    f"latency is known to be small)"
+                )
             raise IngestError(
                 f"{path}: topic {topic}: header stamps must increase, but message {i + 1} is stamped "
                 f"{stamps[i + 1] / NS:.6f} s after message {i} at {stamps[i] / NS:.6f} s"
@@ -324,7 +347,8 @@ def open_rosbag_episode(
             raise
         raise IngestError(f"{path}: {err}") from err
     except _read_errors() as err:  # truncated / corrupt files
-        raise IngestError(f"{path}: cannot read the recording ({type(err).__name__}: {err})") from err
+        raise IngestError(f"{path}: cannot read the recording ({type(err).__name__}: {err}){_repair_hint(path)}") \
+            from err
 
 
 def _open(
@@ -472,7 +496,7 @@ def _plan(path: Path, tmap: TopicMap, idx: _Index, opts: RosbagOptions) -> Sourc
             others = [p for c in cams for t in (c.rgb, c.depth) if t and t != ref_topic
                       for p in [_stream_period_ns(idx, t, np.asarray(idx.stamps[t], np.int64))] if p is not None]
             period = max(others) if others else NS / 30.0
-        rate = NS / period
+        rate = round(NS / period, 6)  # a median of integer ns periods: 30.000000300000004 Hz is 30.0
     tol_ns = (tmap.tolerance_ms * 1e6) if tmap.tolerance_ms else period / 2.0
     ref_latency = float(np.median(ref_logs - ref_stamps))
 
@@ -1059,7 +1083,8 @@ def _stream(
     except DynarendError:
         raise
     except _read_errors() as err:
-        raise IngestError(f"{path}: reading images failed ({type(err).__name__}: {err})") from err
+        raise IngestError(f"{path}: reading images failed ({type(err).__name__}: {err}){_repair_hint(path)}") \
+            from err
     if next_frame < n:
         raise IngestError(f"{path}: the recording ended before frame {next_frame} of {n} was complete "
                           f"(truncated recording?)")

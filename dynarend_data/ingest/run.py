@@ -103,8 +103,10 @@ def find_recordings(sources: Sequence[Path]) -> list[Recording]:
             found += _recordings_at(src, kind)
             continue
         if src.is_file():
+            active = ("; a .bag.active file is a ROS1 recording that was not closed: `rosbag reindex` it and rename "
+                      "it to .bag" if src.name.endswith(".bag.active") else "")
             raise IngestError(f"{src}: not a recognised recording (expected .bag, .mcap, a ROS2 bag folder with "
-                              f"metadata.yaml, or an RLBench episode folder)")
+                              f"metadata.yaml, or an RLBench episode folder){active}")
         before = len(found)
         for root, dirs, files in os.walk(src):
             dirs.sort(key=_natural)

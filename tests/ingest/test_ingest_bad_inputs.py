@@ -52,7 +52,15 @@ def test_truncated_recording(tmp_path, capsys, fmt):
     data = target.read_bytes()
     target.write_bytes(data[: int(len(data) * 0.6)])
     code, err = run_ingest_cli(capsys, rec, "--out", tmp_path / "ds")
-    assert_clean_failure(code, err, tmp_path / "ds", rec)
+    repair = {"ros1": "rosbag reindex", "ros2-sqlite": "ros2 bag reindex", "mcap": "mcap recover -o"}[fmt]
+    assert_clean_failure(code, err, tmp_path / "ds", rec, "if the recording was cut short", repair)
+
+
+def test_unclosed_ros1_recording_is_named(tmp_path, capsys):
+    active = tmp_path / "rec.bag.active"  # what rosbag record leaves when it is killed
+    active.write_bytes(write_ros1(generate_episode(CFG), tmp_path / "a.bag").read_bytes()[:5000])
+    code, err = run_ingest_cli(capsys, active, "--out", tmp_path / "ds")
+    assert_clean_failure(code, err, tmp_path / "ds", active, "`rosbag reindex` it and rename it to .bag")
 
 
 def test_corrupt_bytes(tmp_path, capsys):
@@ -108,6 +116,17 @@ def test_non_monotonic_stamps(tmp_path, capsys):
     bag = write_ros1(generate_episode(CFG), tmp_path / "a.bag", messages=msgs)
     code, err = run_ingest_cli(capsys, bag, "--out", tmp_path / "ds")
     assert_clean_failure(code, err, tmp_path / "ds", bag, "/front/color/image_raw", "must increase", "message 4")
+
+
+def test_unset_image_stamps(tmp_path, capsys):
+    """A publisher that leaves header.stamp at 0: said so, not "stamped 0.000000 s after ... 0.000000 s"."""
+    msgs = [replace(m, header={**m.fields["header"], "stamp": 0}) if m.topic == "/front/color/image_raw" else m
+            for m in messages()]
+    bag = write_ros1(generate_episode(CFG), tmp_path / "a.bag", messages=msgs)
+    code, err = run_ingest_cli(capsys, bag, "--out", tmp_path / "ds")
+    n = sum(m.topic == "/front/color/image_raw" for m in msgs)
+    assert_clean_failure(code, err, tmp_path / "ds", bag, f"topic /front/color/image_raw: {n} of its {n} messages "
+                         "have header stamp 0 (unset by the publisher)")
 
 
 def test_calibration_file_whose_rotation_is_not_a_rotation(tmp_path, capsys):
