@@ -125,6 +125,7 @@ class _Index:
     gripper_t: list[int] = field(default_factory=list)  # the map's gripper_joint_states topic
     gripper_msgs: list[Any] = field(default_factory=list)
     pose_t: list[int] = field(default_factory=list)
+    pose_frame: str | None = None  # header.frame_id of the ee pose topic's first message
     pose7: list[np.ndarray] = field(default_factory=list)
     bool_t: list[int] = field(default_factory=list)
     bools: list[bool] = field(default_factory=list)
@@ -182,6 +183,8 @@ def _index(path: Path, tmap: TopicMap, image_topics: set[str], extra: set[str] |
                 idx.logs.setdefault(topic, []).append(int(log_ns))
             elif topic == r.ee_pose_topic:
                 p, q = msg.pose.position, msg.pose.orientation
+                if idx.pose_frame is None:
+                    idx.pose_frame = str(msg.header.frame_id).lstrip("/")
                 idx.pose_t.append(_stamp(msg.header))
                 idx.pose7.append(np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w]))
             elif topic == r.gripper_bool_topic:
@@ -904,7 +907,20 @@ def _robot_state(
         held = np.clip(np.searchsorted(bt, times, side="right") - 1, 0, len(bt) - 1)
         out["gripper_open"] = np.asarray(idx.bools, bool)[held]
     if r.ee_pose_topic and idx.pose7:
-        out["ee_pose"] = _interp_pose7(np.asarray(idx.pose_t, np.int64), np.stack(idx.pose7), times)
+        p7 = _interp_pose7(np.asarray(idx.pose_t, np.int64), np.stack(idx.pose7), times)
+        frame = idx.pose_frame
+        if frame and base and frame != base:  # poses in another frame than the cameras': brought into the base
+            if not (frame in idx.tf.frames() and idx.tf.can_transform(base, frame)):
+                raise IngestError(
+                    f"{path}: topic {r.ee_pose_topic}: the end-effector poses are in frame {frame!r} (header.frame_id),"
+                    f" and /tf or /tf_static does not connect it to the base frame {base!r} of the cameras"
+                    f"{_tf_static_note(idx)}; pass --calib FILE posing one in the other, or set base_frame: {frame} "
+                    f"in the topic map if the cameras are posed in it"
+                )
+            from dynarend_data.geometry.se3 import matrix_to_pose7, pose7_to_matrix
+
+            p7 = matrix_to_pose7(idx.tf.lookup_many(base, frame, times) @ pose7_to_matrix(p7))
+        out["ee_pose"] = p7
     elif r.ee_frame:
         base = base or r.ee_frame
         if base != r.ee_frame and r.ee_frame in idx.tf.frames() and not idx.tf.can_transform(base, r.ee_frame):

@@ -167,6 +167,50 @@ def test_pose_topic_and_bool_gripper_topic(tmp_path):
     assert reader.manifest.cameras["front"].depth_key is None  # a camera without depth is fine
 
 
+def test_pose_topic_in_another_frame_is_brought_into_the_base_frame(tmp_path):
+    """PoseStamped in a mount frame below the base: composed with the tf to it, not stored as if in the base.
+
+    Before, the header's frame was ignored: poses relative to the mount (here 0.1 m and 30 deg off the base) were
+    stored as base-frame poses with exit 0. A frame the tf tree does not connect to the base is an error.
+    """
+    import pytest
+
+    from dynarend_data.errors import IngestError
+    from dynarend_data.geometry.se3 import euler_xyz_to_matrix, invert, make_transform, matrix_to_pose7, pose7_to_matrix
+    from dynarend_data.ingest.topics import CameraTopics, RobotTopics, TopicMap
+
+    ep = generate_episode(CFG)
+    base, r = ep.meta.base_frame, ep.robot
+    T_base_mount = make_transform(euler_xyz_to_matrix([0.0, 0.0, np.pi / 6]), [0.1, 0.0, 0.0])
+
+    def write(frame: str, name: str):
+        msgs = [m for m in build_messages(ep) if m.topic != "/tf"]
+        mount = {"header": {"stamp": 0, "frame_id": base}, "child_frame_id": "mount",
+                 "transform": _transform(T_base_mount)}
+        msgs.append(RosMessage("/tf_static", 0, "tf2_msgs/msg/TFMessage", {"transforms": [mount]}, latched=True))
+        for k, t in enumerate(r.t_ns.tolist()):
+            p = matrix_to_pose7(invert(T_base_mount) @ pose7_to_matrix(r.ee_pose[k]))
+            pose = {"header": {"stamp": t, "frame_id": frame},
+                    "pose": {"position": dict(zip("xyz", map(float, p[:3]))),
+                             "orientation": dict(zip("xyzw", map(float, p[3:])))}}
+            msgs.append(RosMessage("/ee_pose", t + 1_000_000, "geometry_msgs/msg/PoseStamped", pose))
+        return write_ros1(ep, tmp_path / name, messages=sorted(msgs, key=lambda m: m.log_ns))
+
+    front = CameraTopics(rgb="/front/color/image_raw", camera_info="/front/color/camera_info")
+    tmap = TopicMap(cameras={"front": front}, robot=RobotTopics(joint_states="/joint_states", ee_pose_topic="/ee_pose"))
+    report = run_ingest(IngestConfig(topic_map=tmap), [write("mount", "mount.bag")], tmp_path / "ds")
+    st = EpisodeReader(tmp_path / "ds" / "episodes" / report.episodes[0].id).state()
+    for i, t in enumerate(st["t_ns"].tolist()):
+        truth = ep.robot_state_at(int(t))["ee_pose"]
+        assert np.abs(st["ee_pose"][i][:3] - truth[:3]).max() < 1e-9
+        q = st["ee_pose"][i][3:]
+        assert min(np.abs(q - truth[3:]).max(), np.abs(q + truth[3:]).max()) < 1e-9
+    with pytest.raises(IngestError, match=r"topic /ee_pose: the end-effector poses are in frame 'world' "
+                                          r"\(header.frame_id\), and /tf or /tf_static does not connect it"):
+        run_ingest(IngestConfig(topic_map=tmap), [write("world", "world.bag")], tmp_path / "ds2")
+    assert not (tmp_path / "ds2").exists()
+
+
 def test_joint_velocities_by_finite_differences_when_absent(tmp_path):
     ep = generate_episode(CFG)
     msgs = [dataclasses.replace(m, fields={**m.fields, "velocity": np.zeros(0)}) if m.topic == "/joint_states" else m
