@@ -859,8 +859,8 @@ def _robot_state(
     recorded, or a split bag's second file has no /tf_static) is an error naming both parts of the tree: a pose
     relative to another root would be stored as if it were in the base frame.
 
-    Joints come from ``joint_states`` and, where the map names one, ``gripper_joint_states`` (franka_gripper and
-    franka_ros2 publish the fingers apart); a joint on both is read from ``joint_states``.
+    Joints come from ``joint_states`` and, where the map names one, ``gripper_joint_states`` (franka_ros and franka_ros2
+    publish the fingers on ``/franka_gripper/joint_states``); a joint on both is read from ``joint_states``.
     """
     out: dict[str, Any] = {"joint_names": [], "joint_pos": None, "joint_vel": None, "ee_pose": None,
                            "gripper_open": None}

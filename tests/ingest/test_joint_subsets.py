@@ -98,7 +98,7 @@ GRIPPER_TOPIC = "/franka_gripper/joint_states"
 
 @pytest.mark.parametrize("arm_topic, fingers_on_arm_topic", [
     ("/franka_state_controller/joint_states", False),  # franka_ros recorded without joint_state_publisher
-    ("/joint_states", False),  # franka_ros2: fr3 joints on /joint_states, the fingers on the gripper's topic
+    ("/joint_states", False),  # the arm alone on /joint_states, the fingers on the gripper node's topic
     ("/joint_states", True),  # franka_ros merged /joint_states beside the gripper's own topic
 ])
 def test_gripper_on_its_own_topic_stores_what_one_topic_stores(

@@ -226,7 +226,12 @@ JS = "sensor_msgs/msg/JointState"
     # franka_ros recorded without joint_state_publisher: the arm is not the first topic by name
     (["/franka_state_controller/joint_states", "/franka_gripper/joint_states"],
      "/franka_state_controller/joint_states", "/franka_gripper/joint_states"),
-    # franka_ros2 (franka_bringup): fr3 joints on /joint_states, the fingers on the gripper node's topic
+    # franka_ros2 (franka_bringup): joint_state_publisher merges /franka/joint_states and the gripper's topic
+    (["/joint_states", "/franka/joint_states", "/franka_gripper/joint_states"],
+     "/joint_states", "/franka_gripper/joint_states"),
+    # franka_ros2 recorded without the merger
+    (["/franka/joint_states", "/franka_gripper/joint_states"], "/franka/joint_states", "/franka_gripper/joint_states"),
+    # the arm alone on /joint_states, the fingers on the gripper node's topic
     (["/joint_states", "/franka_gripper/joint_states"], "/joint_states", "/franka_gripper/joint_states"),
     (["/joint_states"], "/joint_states", None),
     (["/robotiq_hand/joint_states"], "/robotiq_hand/joint_states", None),  # a gripper alone is all there is
