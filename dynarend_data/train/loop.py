@@ -28,7 +28,7 @@ import torch.nn.functional as F  # noqa: N812 - the usual name
 
 from dynarend_data.errors import DynarendError, RecordsError, TrainError
 from dynarend_data.formats.train import TrainJob
-from dynarend_data.io import atomic_write_text
+from dynarend_data.io import atomic_write_text, is_owned, mark_owned
 from dynarend_data.model.action import heatmap_targets, translation_ce
 from dynarend_data.model.config import ModelConfig, workspace_from_index
 from dynarend_data.model.dynarend import DynaRend, parameter_counts
@@ -452,6 +452,41 @@ class _Session:
         return self.world > 1
 
 
+def _is_run(folder: Path) -> bool:
+    """Whether ``folder`` is a run folder dynarend's trainer wrote (its marker, or an older run's config.json)."""
+    if is_owned(folder):
+        return True
+    try:
+        doc = json.loads((folder / TrainJob.FILENAME).read_text(encoding="utf-8"))
+    except (OSError, ValueError, UnicodeDecodeError):
+        return False
+    return isinstance(doc, dict) and doc.get("format") == TrainJob.FORMAT and (folder / "run.json").is_file()
+
+
+def _check_run_folder(run: Path, records: Path) -> None:
+    """The run folder may be written: not a file, not a folder of the user's, not inside or around an input.
+
+    Raises:
+        TrainError: naming what is in the way. ``--overwrite`` removes a run folder, so a folder that is not one
+            (user files, a dataset) is refused even when it has no checkpoints yet: a later ``--overwrite`` would
+            delete everything in it.
+    """
+    if run.exists() and not run.is_dir():
+        raise TrainError(f"{run}: exists and is not a folder (expected a run folder for --out)")
+    if run.is_dir() and not _is_run(run):
+        try:
+            shown = sorted(p.name for p in run.iterdir())[:5]
+        except OSError:
+            shown = ["(unreadable)"]
+        if shown:
+            raise TrainError(f"{run}: this folder is not a dynarend training run (no run.json; it holds "
+                             f"{', '.join(shown)}); training will not write into it: choose another --out")
+    out, src = run.resolve(), Path(records).resolve()
+    if src == out or out.is_relative_to(src) or src.is_relative_to(out):
+        raise TrainError(f"{run}: the run folder and the records {records} overlap (one holds the other): "
+                         f"choose an --out outside the records")
+
+
 def _open_session(job: TrainJob, records: Path, run: Path, *, resume: bool, overwrite: bool, verify: bool,
                   world: int, rank: int, local_rank: int, device: torch.device,
                   say: Callable[[str], None]) -> _Session:
@@ -464,14 +499,11 @@ def _open_session(job: TrainJob, records: Path, run: Path, *, resume: bool, over
     has_ckpt = ckpt_root.is_dir() and any(ckpt_root.glob("step_*/state.json"))
     if resume and not has_ckpt:
         raise TrainError(f"{run}: --resume, but the run has no checkpoint")
-    if has_ckpt and not resume:
-        if not overwrite:
-            raise TrainError(f"{run}: a run with checkpoints exists: pass --resume to continue it or "
-                             f"--overwrite to start again")
-        if main:
-            shutil.rmtree(run)
-    if world > 1:
-        torch.distributed.barrier()
+    replace_old = has_ckpt and not resume
+    if replace_old and not overwrite:
+        raise TrainError(f"{run}: a run with checkpoints exists: pass --resume to continue it or "
+                         f"--overwrite to start again")
+    _check_run_folder(run, records)  # an --init checkpoint inside the run is read before --overwrite removes it
     if main:
         note(f"opening records {records}" + (" and verifying the shard checksums" if verify else ""))
     ds = open_records(records, verify=verify)
@@ -525,12 +557,19 @@ def _open_session(job: TrainJob, records: Path, run: Path, *, resume: bool, over
         left = load_model_weights(ck, model, skip_prefixes=skip, strict=False)
         say(f"initialised from {ck} ({len(left)} tensors left at their initial values)")
     if main:
+        if replace_old:  # only now that the records, the config and any --init checkpoint have checked out
+            note(f"--overwrite: removing the earlier run {run}")
+            shutil.rmtree(run)
         run.mkdir(parents=True, exist_ok=True)
+        if not is_owned(run):
+            mark_owned(run, "train run")
         job.save(run / TrainJob.FILENAME)
         atomic_write_text(run / "run.json", json.dumps({
             "records": str(records.resolve()), "parameters": counts, "model_config": cfg.model_dump(mode="json"),
             "language_dim": lang.dim, "world_size": world, "holdout_every": tc.holdout_every,
             "phase": tc.phase}, indent=2) + "\n")
+    if world > 1:
+        torch.distributed.barrier()
     train_pos, held_pos, how = split_samples(ds.index, tc.holdout_every)
     say(how)
     if tc.phase == "finetune":

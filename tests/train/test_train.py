@@ -149,6 +149,37 @@ def test_bad_inputs_are_typed_errors_naming_the_file_or_field(train_records, tin
         evaluate_run(tmp_path / "src", train_records)
 
 
+def test_overwrite_removes_only_a_run_and_only_after_the_inputs_check_out(train_records, tiny_job, tmp_path):
+    """Before, ``--overwrite`` removed the run folder first (a missing --init or records then left nothing), and
+    any folder was taken as a run, so a second ``--overwrite`` run deleted the user's files beside the first."""
+    quiet = {"log": lambda _m: None}
+    job = tiny_job(steps=1, checkpoint_every=1)
+    user = tmp_path / "project"
+    (user / "notes").mkdir(parents=True)
+    (user / "precious.txt").write_text("mine")
+    with pytest.raises(TrainError, match=r"project: this folder is not a dynarend training run .*precious.txt"):
+        train(job, train_records, user, **quiet)
+    with pytest.raises(TrainError, match="not a dynarend training run"):
+        train(job, train_records, user, overwrite=True, **quiet)
+    assert sorted(p.name for p in user.iterdir()) == ["notes", "precious.txt"]
+    run = tmp_path / "run"
+    train(job, train_records, run, **quiet)
+    before = sorted(p.relative_to(run) for p in run.rglob("*"))
+    for bad in (dict(records=tmp_path / "nowhere"),
+                dict(job=job.model_copy(update={"train": job.train.model_copy(
+                    update={"phase": "finetune", "init_from": str(tmp_path / "no_such_run")})})),
+                dict(run=train_records / "inside")):
+        args = {"job": job, "records": train_records, "run": run, **bad}
+        with pytest.raises(TrainError):
+            train(args["job"], args["records"], args["run"], overwrite=True, **quiet)
+        assert sorted(p.relative_to(run) for p in run.rglob("*")) == before  # the old run is whole
+    assert not (train_records / "inside").exists()
+    # an --init checkpoint inside the run it overwrites is read first
+    own = job.model_copy(update={"train": job.train.model_copy(update={"init_from": str(run)})})
+    train(own, train_records, run, overwrite=True, **quiet)
+    assert (run / "checkpoints/step_00000001/state.json").is_file() and (run / ".dynarend-output.json").is_file()
+
+
 def test_lr_schedule():
     kw = dict(lr=1.0, min_lr=0.1, warmup=10, total=110)
     assert lr_at(5, **kw) == 0.5 and lr_at(10, **kw) == 1.0
