@@ -336,7 +336,7 @@ def _sub_split(split: DatasetSplit | None, ids: Sequence[str]) -> DatasetSplit |
                                     "held_out": [e for e in split.held_out if e in keep]})
 
 
-@locked_output("out", "dynarend dataset filter")
+@locked_output("out", "dynarend dataset filter", inputs=("dataset",))
 def filter_dataset(dataset: Path, out: Path, criteria: FilterCriteria, *, overwrite: bool = False,
                    log: Callable[[str], None] = lambda _m: None) -> ToolReport:
     """Write the episodes of ``dataset`` that meet ``criteria`` as the new dataset ``out`` (hard links).
@@ -430,7 +430,7 @@ def _merged_stages(manifests: Sequence[DatasetManifest]) -> dict[str, Any]:
     return out
 
 
-@locked_output("out", "dynarend dataset merge")
+@locked_output("out", "dynarend dataset merge", inputs=("parts",))
 def merge_datasets(parts: Sequence[Path], out: Path, *, overwrite: bool = False) -> ToolReport:
     """Merge the datasets ``parts`` into the new dataset ``out`` (hard links); episode ids must not clash.
 

@@ -520,13 +520,36 @@ def writer_lock(target: Path, command: str, *, create_parent: bool = True) -> It
 _F = TypeVar("_F", bound=Callable[..., Any])
 
 
-def locked_output(param: str, command: str, *, create_parent: bool = True) -> Callable[[_F], _F]:
+def check_apart(out: Path, source: Path, *, inside_ok: bool | None = None) -> None:
+    """Raise :class:`OwnershipError` when writing ``out`` would replace or write into the input ``source``.
+
+    ``out`` equal to ``source``, or holding it, would delete the input when the output replaces it. ``out`` inside
+    ``source`` writes into the input (``export --to ply --out DATASET/episodes`` replaced the episodes): refused
+    when ``inside_ok`` is False, allowed when True (a folder of recordings may hold the dataset made from them),
+    and by default refused when ``source`` is a folder dynarend wrote (:func:`is_owned`: a dataset, records).
+    Symlinks are resolved.
+    """
+    o, s = Path(out).resolve(), Path(source).resolve()
+    if o == s or s.is_relative_to(o):
+        raise OwnershipError(f"{out}: the output {'is' if o == s else 'holds'} the input {source}; writing it would "
+                             f"replace the input: choose an --out outside it")
+    if inside_ok is None:
+        inside_ok = not is_owned(s)
+    if not inside_ok and o.is_relative_to(s):
+        raise OwnershipError(f"{out}: the output is inside the input {source}; writing it would change the input: "
+                             f"choose an --out outside it")
+
+
+def locked_output(param: str, command: str, *, create_parent: bool = True,
+                  inputs: tuple[str, ...] = ()) -> Callable[[_F], _F]:
     """Decorate a stage function so that it runs inside :func:`writer_lock` of its argument ``param``.
 
     Args:
         param: the name of the argument that is the output path (``"out"``, ``"dataset"``).
         command: what is writing, for the holder's record (``"dynarend keyframe"``).
         create_parent: as :func:`writer_lock`.
+        inputs: the names of the arguments that are input paths (a path or a sequence of paths): the output may
+            not be, hold, or lie inside one of them (:func:`check_apart`), checked before the lock is taken.
     """
     import functools
     import inspect
@@ -536,9 +559,14 @@ def locked_output(param: str, command: str, *, create_parent: bool = True) -> Ca
 
         @functools.wraps(fn)
         def inner(*args: Any, **kwargs: Any) -> Any:
-            target = sig.bind(*args, **kwargs).arguments.get(param)
+            bound = sig.bind(*args, **kwargs).arguments
+            target = bound.get(param)
             if target is None:
                 return fn(*args, **kwargs)
+            for name in inputs:
+                value = bound.get(name)
+                for source in ([value] if isinstance(value, (str, os.PathLike)) else value or []):
+                    check_apart(Path(target), Path(source))
             with writer_lock(Path(target), command, create_parent=create_parent):
                 return fn(*args, **kwargs)
 

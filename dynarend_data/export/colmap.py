@@ -30,7 +30,7 @@ from dynarend_data.io import locked_output
 from dynarend_data.progress import track
 
 
-@locked_output("out", "dynarend export")
+@locked_output("out", "dynarend export", inputs=("dataset",))
 def export_colmap(dataset: Path, out: Path, *, episode: str | None = None, workspace: Workspace | None = None,
                   voxel_size: float = 0.005, overwrite: bool = False) -> ExportReport:
     """Write one COLMAP model per episode (or only ``episode``) under ``out``."""

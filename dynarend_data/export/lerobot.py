@@ -345,7 +345,7 @@ def _write_parquet(table: Any, path: Path) -> None:
     pq.write_table(table, str(path))
 
 
-@locked_output("out", "dynarend export")
+@locked_output("out", "dynarend export", inputs=("dataset",))
 def export_lerobot(dataset: Path, out: Path, *, episode: str | None = None, version: str = "3.0",
                    fps: int | None = None, vcodec: str = DEFAULT_VIDEO["vcodec"],
                    pix_fmt: str = DEFAULT_VIDEO["pix_fmt"], crf: int | None = DEFAULT_VIDEO["crf"],

@@ -51,7 +51,7 @@ def write_ply_open3d(cloud: PointCloud, path: Path) -> Path:
     return path
 
 
-@locked_output("out", "dynarend export")
+@locked_output("out", "dynarend export", inputs=("dataset",))
 def export_ply(dataset: Path, out: Path, *, episode: str | None = None, workspace: Workspace | None = None,
                voxel_size: float | None = 0.005, overwrite: bool = False) -> ExportReport:
     """Write the fused cloud of every keyframe of every episode (or ``episode``) under ``out``.

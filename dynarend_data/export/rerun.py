@@ -86,7 +86,7 @@ def _log_episode(rr: Any, rec: Any, dataset: Path, reader: Any, keyframes: list[
     report.episodes.append(E)
 
 
-@locked_output("out", "dynarend export")
+@locked_output("out", "dynarend export", inputs=("dataset",))
 def export_rerun(dataset: Path, out: Path, *, episode: str | None = None, every: int = 1,
                  jpeg_quality: int | None = 90, workspace: Workspace | None = None,
                  overwrite: bool = False) -> ExportReport:
@@ -97,6 +97,8 @@ def export_rerun(dataset: Path, out: Path, *, episode: str | None = None, every:
         raise ExportError(f"export --to rerun: --every must be >= 1, found {every}")
     if out.exists() and not overwrite:
         raise ExportError(f"{out} exists: pass --overwrite or choose another --out")
+    if out.exists():
+        _check_rrd(out)
     eps = checked_readers(dataset, episode, keyframes=False)  # every input checked before the file is started
     report = ExportReport(out=out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -117,6 +119,22 @@ def export_rerun(dataset: Path, out: Path, *, episode: str | None = None, every:
             os.unlink(tmp)
     report.files.append(out)
     return report
+
+
+def _check_rrd(out: Path) -> None:
+    """``--overwrite`` replaces an ``.rrd`` file only: not a folder, not any other file (a user's notes.txt)."""
+    from dynarend_data.errors import OwnershipError
+
+    if out.is_dir():
+        raise OwnershipError(f"{out}: is a folder; export --to rerun writes one .rrd file: choose another --out")
+    try:
+        with open(out, "rb") as f:
+            head = f.read(4)
+    except OSError as err:
+        raise ExportError(f"{out}: cannot read the file --overwrite would replace ({err})") from err
+    if not head.startswith(b"RRF"):
+        raise OwnershipError(f"{out}: not a rerun recording (it starts with {head!r}, an .rrd starts with b'RRF'); "
+                             f"dynarend will not replace it: choose another --out or remove it yourself")
 
 
 def rrd_entities(path: Path) -> dict[str, list[str]]:

@@ -160,6 +160,12 @@ def run_ingest(
 
     out = Path(out)
     recordings = find_recordings(sources)
+    from dynarend_data.io import check_apart
+
+    for source in sources:  # a folder of recordings may hold the dataset; a recording itself may not
+        check_apart(out, Path(source), inside_ok=Path(source).is_dir() and not detect(Path(source)))
+    for rec in recordings:
+        check_apart(out, rec.path)
     if episode_id is not None and len(recordings) != 1:
         raise IngestError(f"episode_id {episode_id!r} names one episode, but the sources hold {len(recordings)} "
                           f"recordings")

@@ -185,9 +185,10 @@ def inspect_dataset(
     from dynarend_data.dataset.episodes import EpisodeReader, select_episodes
     from dynarend_data.formats import DatasetManifest
     from dynarend_data.inspection.html import write_index
-    from dynarend_data.io import atomic_output
+    from dynarend_data.io import atomic_output, check_apart
 
     dataset, out = Path(dataset), Path(out)
+    check_apart(out, dataset)
     episodes = select_episodes(dataset, episode)
     DatasetManifest.load(dataset / DatasetManifest.FILENAME)
     for ep in episodes:  # every store whole (chunks there, checksums right) before the page is started

@@ -202,10 +202,11 @@ def inspect_records(
             exists without ``overwrite``.
     """
     from dynarend_data.inspection.html import write_page
-    from dynarend_data.io import atomic_output
+    from dynarend_data.io import atomic_output, check_apart
     from dynarend_data.records.reader import RecordsDataset
 
     records, out = Path(records), Path(out)
+    check_apart(out, records)
     if samples < 1:
         raise DynarendError(f"--samples: expected a positive count, found {samples}")
     ds = RecordsDataset(records, decode="numpy", depth="metres")

@@ -308,7 +308,7 @@ def _samples(
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-@locked_output("out", "dynarend records")
+@locked_output("out", "dynarend records", inputs=("dataset",))
 def build_records(
     cfg: RecordsConfig, dataset: Path, out: Path, *, overwrite: bool = False, workers: int | None = None
 ) -> RecordsReport:

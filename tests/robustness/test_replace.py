@@ -175,6 +175,50 @@ def test_run_refuses_an_output_that_holds_its_sources(tmp_path: Path, two_record
     assert not (out / "results").exists()
 
 
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_an_output_that_is_holds_or_lies_in_its_input_is_refused(
+        tmp_path: Path, two_recordings: tuple[Path, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    """Before, only ``dataset filter/merge`` (equality) and ``run`` checked: ``ingest r1 --out r1 --overwrite``
+    replaced the recordings with the dataset, ``export --to ply --out DS/episodes --overwrite`` deleted the episodes,
+    ``export --to rerun --out DS/dataset.json --overwrite`` (or any user file) became an .rrd."""
+    import shutil
+
+    from dynarend_cli.main import main
+
+    recs = tmp_path / "recs"
+    recs.mkdir()
+    shutil.copy(two_recordings[0], recs / "a.bag")
+    ds = tmp_path / "ds"
+    assert main(["ingest", str(recs), "--out", str(ds)]) == 0
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    before = {"recs": _snapshot(recs), "ds": _snapshot(ds)}
+    cases = [
+        (["ingest", str(recs), "--out", str(recs)], "the output is the input"),
+        (["ingest", str(recs / "a.bag"), "--out", str(recs)], "the output holds the input"),
+        (["inspect", str(ds), "--out", str(ds)], "the output is the input"),
+        (["export", str(ds), "--to", "ply", "--out", str(ds / "episodes")], "the output is inside the input"),
+        (["export", str(ds), "--to", "colmap", "--out", str(ds / "episodes")], "the output is inside the input"),
+        (["export", str(ds), "--to", "lerobot", "--out", str(ds)], "the output is the input"),
+        (["export", str(ds), "--to", "rerun", "--out", str(ds / "dataset.json")], "the output is inside the input"),
+        (["export", str(ds), "--to", "rerun", "--out", str(notes)], "not a rerun recording"),
+        (["dataset", "filter", str(ds), "--out", str(ds)], "the output is the input"),
+        (["records", str(ds), "--out", str(ds / "records")], "the output is inside the input"),
+    ]
+    for args, said in cases:
+        capsys.readouterr()
+        assert main([*args, "--overwrite"]) == 1, args
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and said in err and "Traceback" not in err, (args, err)
+    assert {"recs": _snapshot(recs), "ds": _snapshot(ds)} == before and notes.read_text() == "mine"
+    # a folder of recordings may hold the dataset made from them
+    assert main(["ingest", str(recs), "--out", str(recs / "dataset")]) == 0
+    assert _snapshot(recs / "dataset")
+
+
 def test_run_with_no_recording_done_removes_only_its_own_folders(tmp_path: Path) -> None:
     (tmp_path / "recs").mkdir()
     (tmp_path / "recs" / "broken.bag").write_bytes(b"#ROSBAG V2.0\n" + b"\0" * 64)
