@@ -186,6 +186,11 @@ def _chmod_umask(p: Path, full: int) -> None:
         os.chmod(p, full & ~umask())
 
 
+def apply_umask(path: Path) -> None:
+    """Give a file written through ``mkstemp`` or a library (mode 0600) the user's umask, as ``open`` would."""
+    _chmod_umask(Path(path), 0o666)
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (temporary file in the same directory, fsync, rename), umask modes."""
     path = Path(path)

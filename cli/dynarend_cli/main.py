@@ -18,6 +18,7 @@ import errno
 import os
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from dynarend_cli import (
     cmd_dataset,
@@ -122,17 +123,47 @@ def _one_line(text: str) -> str:
     return text if len(text) <= _MAX_LINE else text[: _MAX_LINE - 3] + "..."
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that the same clean-up runs (temporaries removed, locks released)."""
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise _Terminated
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``dynarend`` with ``argv`` (default ``sys.argv[1:]``) and return the exit code."""
+    """Run ``dynarend`` with ``argv`` (default ``sys.argv[1:]``) and return the exit code.
+
+    SIGTERM (``kill``, a scheduler's time limit, ``timeout``) unwinds like Ctrl-C: the partial output and the lock
+    are removed and the old output is left whole; exit code 143. Before, the process died on the spot and left
+    ``.OUT.lock`` and ``.OUT.*.partial`` beside the output.
+    """
+    import signal
+    import threading
+
     parser = build_parser()
     args = parser.parse_args(argv)
     if not args.command:
         parser.print_help()
         return 2
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return _dispatch(args)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     from dynarend_data.errors import DynarendError
 
     try:
         return COMMANDS[args.command][2](args)
+    except _Terminated:
+        print("error: terminated (SIGTERM)", file=sys.stderr)
+        return 143
     except DynarendError as err:
         if args.debug:
             raise

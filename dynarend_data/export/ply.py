@@ -19,7 +19,7 @@ import numpy as np
 from dynarend_data.errors import ExportError
 from dynarend_data.export.common import ExportReport, checked_readers, keyframe_cloud
 from dynarend_data.geometry.pointcloud import PointCloud, Workspace
-from dynarend_data.io import locked_output
+from dynarend_data.io import apply_umask, locked_output
 from dynarend_data.progress import track
 
 
@@ -34,6 +34,7 @@ def write_ply_open3d(cloud: PointCloud, path: Path) -> Path:
     pcd.colors = o3d.utility.Vector3dVector(cloud.colors.astype(np.float64) / 255.0)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".ply", dir=path.parent)
     os.close(fd)
+    apply_umask(Path(tmp))  # mkstemp's 0600 would survive the rename
     try:
         if not o3d.io.write_point_cloud(Path(tmp), pcd, write_ascii=False, compressed=False):
             raise ExportError(f"{path}: open3d could not write the PLY file")

@@ -26,7 +26,7 @@ import numpy as np
 from dynarend_data.errors import ExportError
 from dynarend_data.export.common import ExportReport, checked_readers, keyframe_cloud
 from dynarend_data.geometry.pointcloud import Workspace
-from dynarend_data.io import locked_output
+from dynarend_data.io import apply_umask, locked_output
 from dynarend_data.progress import track
 
 
@@ -104,6 +104,7 @@ def export_rerun(dataset: Path, out: Path, *, episode: str | None = None, every:
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".rrd", dir=out.parent)
     os.close(fd)
+    apply_umask(Path(tmp))  # mkstemp's 0600 would survive the rename
     try:
         rec = rr.RecordingStream("dynarend-data", recording_id=f"dynarend:{Path(dataset).resolve().name}")
         rec.save(tmp)

@@ -483,6 +483,16 @@ def _plan(path: Path, tmap: TopicMap, idx: _Index, opts: RosbagOptions) -> Sourc
         ref_stamps, first = np.unique(ref_stamps, return_index=True)
         ref_logs = ref_logs[first] if len(ref_logs) == len(idx.joint_t) else ref_stamps
     if tmap.rate_hz:
+        for cam in cams:  # a grid faster than a camera repeats its images under a rate the frames do not have
+            for topic in (cam.rgb, cam.depth):
+                own = _stream_period_ns(idx, topic, np.asarray(idx.stamps[topic], np.int64)) if topic else None
+                if own is not None and tmap.rate_hz > 1.05 * NS / own:
+                    raise IngestError(
+                        f"{path}: rate {tmap.rate_hz:g} Hz (--rate or rate_hz) is faster than topic {topic} of camera "
+                        f"{cam.name} ({NS / own:.1f} Hz): frames would repeat its images and be labelled with a rate "
+                        f"they do not have; choose a rate of at most {NS / own:.1f} Hz, or leave it out to take the "
+                        f"reference camera's stamps"
+                    )
         starts = [idx.stamps[t][0] for c in cams for t in (c.rgb, c.depth) if t] or [int(ref_stamps[0])]
         ends = [idx.stamps[t][-1] for c in cams for t in (c.rgb, c.depth) if t] or [int(ref_stamps[-1])]
         t0, t1 = max(starts), min(ends)

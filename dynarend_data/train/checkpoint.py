@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from dynarend_data.errors import TrainError
-from dynarend_data.io import atomic_write_text
+from dynarend_data.io import apply_umask, atomic_write_text
 
 __all__ = ["CHECKPOINT_FORMAT", "find_checkpoint", "load_model_weights", "load_optimizer", "read_state",
            "save_checkpoint"]
@@ -40,6 +40,7 @@ def save_checkpoint(run: Path, step: int, model: nn.Module, optimizer: torch.opt
     tmp.mkdir()
     weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     save_file(weights, str(tmp / "model.safetensors"))
+    apply_umask(tmp / "model.safetensors")  # safetensors writes 0600
     body: dict[str, Any] = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, "step": step, **state}
     if optimizer is not None:
         names = {id(p): n for n, p in model.named_parameters()}
@@ -53,6 +54,7 @@ def save_checkpoint(run: Path, step: int, model: nn.Module, optimizer: torch.opt
                     if isinstance(val, torch.Tensor):
                         tensors[f"{gi}/{n}/{key}"] = val.detach().cpu().contiguous()
         save_file(tensors, str(tmp / "optimizer.safetensors"))
+        apply_umask(tmp / "optimizer.safetensors")
         body["optimizer"] = {"groups": groups}
     atomic_write_text(tmp / "state.json", json.dumps(body, indent=2, default=_json_default) + "\n")
     shutil.rmtree(final, ignore_errors=True)

@@ -198,3 +198,12 @@ def test_mapped_topic_of_another_message_type(tmp_path, capsys):
     code, err = run_ingest_cli(capsys, bag, "--out", tmp_path / "ds", "--topics", tmp_path / "map.yaml")
     assert_clean_failure(code, err, tmp_path / "ds", bag, "topic /joint_states (the topic map's gripper_bool_topic) "
                          "carries sensor_msgs/msg/JointState; expected std_msgs/msg/Bool")
+
+
+def test_rate_faster_than_a_camera(tmp_path, capsys):
+    """``--rate 60`` on 10 Hz cameras: before, 10 Hz frames were stored as 60 Hz (an export played them 6x fast)."""
+    bag = write_ros1(generate_episode(CFG), tmp_path / "a.bag")
+    code, err = run_ingest_cli(capsys, bag, "--out", tmp_path / "ds", "--rate", "60")
+    assert_clean_failure(code, err, tmp_path / "ds", bag, "rate 60 Hz (--rate or rate_hz) is faster than topic",
+                         "(10.0 Hz)", "at most 10.0 Hz")
+    assert run_ingest_cli(capsys, bag, "--out", tmp_path / "ds", "--rate", "5")[0] == 0

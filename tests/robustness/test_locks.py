@@ -158,6 +158,21 @@ def test_a_killed_writer_never_blocks_the_next(tmp_path: Path, recordings: tuple
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
 
 
+def test_a_terminated_writer_cleans_up_like_an_interrupted_one(tmp_path: Path, recordings: tuple[Path, Path]) -> None:
+    """SIGTERM (kill, a scheduler's limit): before, no handler, so the lock and the partial output were left."""
+    ds = tmp_path / "ds"
+    assert _run("ingest", str(recordings[0]), "--out", str(ds)).returncode == 0
+    a = subprocess.Popen([*DYNAREND, "ingest", str(recordings[1]), "--out", str(ds), "--overwrite"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=_env(DYNAREND_LOCK_HOLD_S="60"),
+                         text=True)
+    lock = _wait_for_lock(ds, a)
+    a.send_signal(signal.SIGTERM)
+    assert a.wait(timeout=60) == 143
+    assert a.stderr is not None and a.stderr.read().strip() == "error: terminated (SIGTERM)"
+    assert not lock.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+    assert _sources(ds) == [str(recordings[0])]  # the old dataset, whole
+
+
 def test_the_lock_is_reentrant_in_one_process_and_shared_through_symlinks(tmp_path: Path) -> None:
     target = tmp_path / "ds"
     target.mkdir()

@@ -133,6 +133,31 @@ def test_outputs_get_the_users_umask(tmp_path: Path, two_recordings: tuple[Path,
             assert mode == want, f"{p}: {oct(mode)} != {oct(want)}"
 
 
+def test_files_written_through_mkstemp_or_safetensors_get_the_users_umask(
+        tmp_path: Path, two_recordings: tuple[Path, Path]) -> None:
+    """PLY, .rrd and checkpoint .safetensors files came out 0600 under umask 022 (mkstemp's and safetensors' mode)."""
+    import torch
+    from dynarend_cli.main import main
+
+    from dynarend_data.train.checkpoint import save_checkpoint
+
+    old = os.umask(0o022)
+    try:
+        ds = tmp_path / "ds"
+        assert main(["ingest", str(two_recordings[0]), "--out", str(ds)]) == 0
+        assert main(["keyframe", str(ds)]) == 0
+        assert main(["export", str(ds), "--to", "ply", "--out", str(tmp_path / "ply")]) == 0
+        assert main(["export", str(ds), "--to", "rerun", "--out", str(tmp_path / "x.rrd")]) == 0
+        model = torch.nn.Linear(2, 2)
+        ck = save_checkpoint(tmp_path / "run", 1, model, torch.optim.SGD(model.parameters(), lr=0.1, momentum=0.9),
+                             {})
+        files = [*(tmp_path / "ply").rglob("*.ply"), tmp_path / "x.rrd", *ck.glob("*.safetensors")]
+        assert len(files) >= 4
+        assert {f.name: oct(f.stat().st_mode & 0o777) for f in files} == {f.name: "0o644" for f in files}
+    finally:
+        os.umask(old)
+
+
 def test_overwrite_refuses_a_folder_dynarend_did_not_write(tmp_path: Path, two_recordings: tuple[Path, Path]) -> None:
     mine = tmp_path / "thesis"
     mine.mkdir()
