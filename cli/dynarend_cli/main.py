@@ -54,7 +54,7 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callab
             cmd_run.add_run, cmd_run.run_run),
     "inspect": ("look at a dataset (summaries, frame grids, timelines, contact sheets, index.html) or a training run",
                 cmd_inspect.add_inspect, cmd_inspect.run_inspect),
-    "export": ("export fused clouds (PLY), a COLMAP model or a rerun recording", cmd_export.add_export,
+    "export": ("export fused clouds (PLY), a COLMAP model, a rerun recording or a LeRobot dataset", cmd_export.add_export,
                cmd_export.run_export),
     "plugins": ("list the registered novel-view generators, depth estimators, feature teachers, language encoders",
                 cmd_plugins.add_plugins, cmd_plugins.run_plugins),

@@ -166,6 +166,10 @@ def run_ingest(
         check_apart(out, Path(source), inside_ok=Path(source).is_dir() and not detect(Path(source)))
     for rec in recordings:
         check_apart(out, rec.path)
+        if cfg.cameras is not None and rec.kind != "rlbench":  # it was ignored: every camera was kept, exit 0
+            raise IngestError(f"{rec.path}: --cameras selects the cameras of RLBench episodes; this is a {rec.kind} "
+                              f"recording: choose its cameras with a topic map (--topics MAP.yaml; --print-topics "
+                              f"prints the proposed one to edit)")
     if episode_id is not None and len(recordings) != 1:
         raise IngestError(f"episode_id {episode_id!r} names one episode, but the sources hold {len(recordings)} "
                           f"recordings")

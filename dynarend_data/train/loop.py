@@ -13,6 +13,7 @@ uninterrupted one exactly on CPU.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -28,7 +29,7 @@ import torch.nn.functional as F  # noqa: N812 - the usual name
 
 from dynarend_data.errors import DynarendError, RecordsError, TrainError
 from dynarend_data.formats.train import TrainJob
-from dynarend_data.io import atomic_write_text, is_owned, mark_owned
+from dynarend_data.io import atomic_write_text, is_owned, mark_owned, writer_lock
 from dynarend_data.model.action import heatmap_targets, translation_ce
 from dynarend_data.model.config import ModelConfig, workspace_from_index
 from dynarend_data.model.dynarend import DynaRend, parameter_counts
@@ -724,7 +725,12 @@ def train(job: TrainJob, records: Path, run: Path, *, steps: int | None = None, 
         torch.cuda.set_device(device)
     say = log if rank == 0 else (lambda _m: None)
     bar = StepProgress("training", tc.steps, enabled=None if rank == 0 else False)  # step, loss, steps/s, ETA
+    # one writer per run folder (rank 0 holds it for the job): two trainings into one --out both "succeeded",
+    # interleaving metrics.jsonl and checkpoints of two histories
+    held = contextlib.ExitStack()
     try:
+        if rank == 0:
+            held.enter_context(writer_lock(run, "dynarend train"))
         s = _open_session(job, records, run, resume=resume, overwrite=overwrite, verify=verify, world=world,
                           rank=rank, local_rank=local_rank, device=device, say=say)
         metrics = MetricsLog(run, enabled=s.main)
@@ -771,5 +777,6 @@ def train(job: TrainJob, records: Path, run: Path, *, steps: int | None = None, 
         raise TrainError(f"training in {run}: {err}") from err
     finally:
         bar.__exit__()
+        held.close()
         if world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()

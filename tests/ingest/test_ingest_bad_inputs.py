@@ -207,3 +207,11 @@ def test_rate_faster_than_a_camera(tmp_path, capsys):
     assert_clean_failure(code, err, tmp_path / "ds", bag, "rate 60 Hz (--rate or rate_hz) is faster than topic",
                          "(10.0 Hz)", "at most 10.0 Hz")
     assert run_ingest_cli(capsys, bag, "--out", tmp_path / "ds", "--rate", "5")[0] == 0
+
+
+def test_rlbench_only_camera_option_on_a_ros_bag(tmp_path, capsys):
+    """``--cameras`` on a ROS bag was ignored (every camera kept, exit 0)."""
+    bag = write_ros1(generate_episode(CFG), tmp_path / "a.bag")
+    code, err = run_ingest_cli(capsys, bag, "--out", tmp_path / "ds", "--cameras", "nope")
+    assert_clean_failure(code, err, tmp_path / "ds", bag, "--cameras selects the cameras of RLBench episodes",
+                         "ros1 recording", "--topics MAP.yaml")

@@ -180,6 +180,30 @@ def test_overwrite_removes_only_a_run_and_only_after_the_inputs_check_out(train_
     assert (run / "checkpoints/step_00000001/state.json").is_file() and (run / ".dynarend-output.json").is_file()
 
 
+def test_a_second_training_into_one_run_fails_fast(train_records, tiny_job, tmp_path):
+    """Before, two trainings (or two --resume) into one --out both exited 0 with interleaved metrics.jsonl."""
+    import time
+
+    from dynarend_data.io import LockError, lock_path
+
+    run = tmp_path / "run"
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from pathlib import Path; "
+                               "from dynarend_data.io import writer_lock\n"
+                               "with writer_lock(Path(sys.argv[1]), 'dynarend train'): time.sleep(60)", str(run)])
+    try:
+        t0 = time.monotonic()
+        while not lock_path(run).exists() and time.monotonic() - t0 < 60:
+            time.sleep(0.05)
+        with pytest.raises(LockError, match=rf"{run}: another dynarend command is writing it.*pid {holder.pid}"):
+            train(tiny_job(steps=1), train_records, run, log=lambda _m: None)
+        assert not run.exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    train(tiny_job(steps=1, checkpoint_every=1), train_records, run, log=lambda _m: None)  # the lock went with it
+    assert not lock_path(run).exists()
+
+
 def test_lr_schedule():
     kw = dict(lr=1.0, min_lr=0.1, warmup=10, total=110)
     assert lr_at(5, **kw) == 0.5 and lr_at(10, **kw) == 1.0
