@@ -38,6 +38,8 @@ SHRINK: list[tuple[str, str, str, str]] = [
     ("README.md", r"^dynarend train .*--resume", "--steps 3", "continues the 2-step run below by one step"),
     ("README.md", r"^dynarend train (?!.*--resume)", "--steps 2", "600 steps of the tiny model: minutes on a CPU"),
     ("README.md", r"--min-frames 50", "--min-frames 5", "the shortened episodes have 9 frames"),
+    ("README.md", r"^dynarend ingest .*--rate 10 ", "--rate 4",
+     "the shortened recordings' cameras run at 4 Hz, and a rate faster than a camera is refused"),
     ("README.md", r"^dynarend inspect records/", "--samples 2", "8 sample grids rendered: slow on a CPU"),
     ("docs/synthetic_tasks.md", r"^dynarend synth ", "--episodes 2 --duration 2 --rate 4 --robot-rate 20",
      "20 episodes of 10 s at 30 Hz: a minute"),

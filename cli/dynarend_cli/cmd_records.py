@@ -104,6 +104,8 @@ def run_records(args: argparse.Namespace) -> int:
     report = build_records(cfg, args.dataset, args.out, overwrite=args.overwrite, workers=args.workers)
     for line in report.skipped:
         print(f"warning: skipped {line}", file=sys.stderr)
+    for line in report.notes:
+        print(f"note: {line}", file=sys.stderr)
     resumed = f" ({report.resumed_shards} kept from an interrupted build)" if report.resumed_shards else ""
     print(f"samples: {report.samples}")
     print(f"shards: {report.shards}{resumed}, {_human(report.total_bytes)}")

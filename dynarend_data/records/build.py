@@ -427,5 +427,10 @@ def _build(
         raise RecordsError(f"{dataset}: {err}") from err
     except OSError as err:
         raise RecordsError(f"{out}: writing records failed: {err}") from err
+    notes = _robot_notes(dataset, plan)
+    if cfg.generated_views > 0 and generated == 0 and resumed == 0:  # before, only validate said so
+        notes.insert(0, f"no generated or warped views in any sample: {dataset} has no augment output for the "
+                        f"selected keyframes (run `dynarend augment {dataset}` first, or pass --generated-views 0 "
+                        f"to build records of the recorded views only)")
     return RecordsReport(out=out, index=index, resumed_shards=resumed, skipped=skipped, augment_views=generated,
-                         seconds=time.perf_counter() - t0, notes=_robot_notes(dataset, plan))
+                         seconds=time.perf_counter() - t0, notes=notes)

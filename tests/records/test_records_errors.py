@@ -83,6 +83,22 @@ def test_cli_command(records_dataset, tmp_path, capsys):
         p.parse_args([str(records_dataset), "--out", "x", "--shard-size", "big"])
 
 
+def test_records_of_a_dataset_without_augment_say_so(small_dataset, tmp_path, capsys):
+    """Before, records asked for 4 generated views by default, found none, and said nothing (validate did)."""
+    from dynarend_cli.cmd_records import add_records, run_records
+
+    p = argparse.ArgumentParser()
+    add_records(p)
+    common = ["--resolution", "32", "--max-points", "500", "--frames", "keyframes"]
+    assert run_records(p.parse_args([str(small_dataset), "--out", str(tmp_path / "a"), *common])) == 0
+    err = capsys.readouterr().err
+    assert f"note: no generated or warped views in any sample: {small_dataset} has no augment output" in err
+    assert "--generated-views 0" in err
+    assert run_records(p.parse_args([str(small_dataset), "--out", str(tmp_path / "b"), *common,
+                                     "--generated-views", "0"])) == 0
+    assert "no generated or warped views" not in capsys.readouterr().err
+
+
 def test_importing_records_does_not_import_torch():
     import subprocess
     import sys
