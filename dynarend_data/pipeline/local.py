@@ -154,6 +154,7 @@ class LocalExecutor:
         broken: list[TaskSpec] = []
         pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_init_worker,
                                    initargs=(os.getpid(), threads))
+        interrupted = False
         try:
             futures = {pool.submit(self.task_fn, t, q): t for t in batch}
             for fut in as_completed(futures):
@@ -172,8 +173,19 @@ class LocalExecutor:
                 results[t.id] = run
                 if self.on_done is not None:
                     self.on_done(run)
+        except BaseException as err:
+            # Ctrl-C or SIGTERM reached the driver alone (``timeout -s INT``, ``kill PID``): waiting for the running
+            # tasks hung the run (the workers go on, or sit on their pipe). Stop them now; what they were writing is
+            # a temporary, collected by the next run, and every stage resumes.
+            interrupted = not isinstance(err, Exception)
+            if interrupted:
+                procs = getattr(pool, "_processes", None) or {}  # pid -> Process (CPython's executor)
+                for proc in list(procs.values()):
+                    with contextlib.suppress(Exception):
+                        proc.terminate()
+            raise
         finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+            pool.shutdown(wait=not interrupted, cancel_futures=True)
         if not broken:
             return []
         self._drain(q)
