@@ -529,20 +529,23 @@ def check_apart(out: Path, source: Path, *, inside_ok: bool | None = None) -> No
     """Raise :class:`OwnershipError` when writing ``out`` would replace or write into the input ``source``.
 
     ``out`` equal to ``source``, or holding it, would delete the input when the output replaces it. ``out`` inside
-    ``source`` writes into the input (``export --to ply --out DATASET/episodes`` replaced the episodes): refused
-    when ``inside_ok`` is False, allowed when True (a folder of recordings may hold the dataset made from them),
-    and by default refused when ``source`` is a folder dynarend wrote (:func:`is_owned`: a dataset, records).
-    Symlinks are resolved.
+    ``source`` is refused when ``inside_ok`` is False and allowed when True (a folder of recordings may hold the
+    dataset made from them). By default it is refused when it lands on one of the input's own entries
+    (``export --to ply --out DATASET/episodes`` replaced the episodes; ``--out DATASET/dataset.json``), and allowed in
+    a new subfolder or in a dynarend output kept inside (``DATASET/records``, which ``validate`` looks for). Symlinks
+    are resolved.
     """
     o, s = Path(out).resolve(), Path(source).resolve()
     if o == s or s.is_relative_to(o):
         raise OwnershipError(f"{out}: the output {'is' if o == s else 'holds'} the input {source}; writing it would "
                              f"replace the input: choose an --out outside it")
-    if inside_ok is None:
-        inside_ok = not is_owned(s)
-    if not inside_ok and o.is_relative_to(s):
-        raise OwnershipError(f"{out}: the output is inside the input {source}; writing it would change the input: "
-                             f"choose an --out outside it")
+    if not o.is_relative_to(s) or inside_ok:
+        return
+    entry = s / o.relative_to(s).parts[0]
+    own_output = is_owned(entry)  # a dynarend output kept inside (records/: index.json), not the input's own part
+    if inside_ok is False or ((entry.exists() or entry.is_symlink()) and not own_output):
+        raise OwnershipError(f"{out}: the output is inside the input {source} (on its {entry.name}); writing it would "
+                             f"change the input: choose an --out outside it")
 
 
 def locked_output(param: str, command: str, *, create_parent: bool = True,

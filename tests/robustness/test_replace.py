@@ -217,7 +217,7 @@ def test_an_output_that_is_holds_or_lies_in_its_input_is_refused(
     recs.mkdir()
     shutil.copy(two_recordings[0], recs / "a.bag")
     ds = tmp_path / "ds"
-    assert main(["ingest", str(recs), "--out", str(ds)]) == 0
+    assert main(["ingest", str(recs), "--out", str(ds)]) == 0 and main(["keyframe", str(ds)]) == 0
     notes = tmp_path / "notes.txt"
     notes.write_text("mine")
     before = {"recs": _snapshot(recs), "ds": _snapshot(ds)}
@@ -231,7 +231,7 @@ def test_an_output_that_is_holds_or_lies_in_its_input_is_refused(
         (["export", str(ds), "--to", "rerun", "--out", str(ds / "dataset.json")], "the output is inside the input"),
         (["export", str(ds), "--to", "rerun", "--out", str(notes)], "not a rerun recording"),
         (["dataset", "filter", str(ds), "--out", str(ds)], "the output is the input"),
-        (["records", str(ds), "--out", str(ds / "records")], "the output is inside the input"),
+        (["records", str(ds), "--out", str(ds / "episodes")], "the output is inside the input"),
     ]
     for args, said in cases:
         capsys.readouterr()
@@ -239,9 +239,12 @@ def test_an_output_that_is_holds_or_lies_in_its_input_is_refused(
         err = capsys.readouterr().err
         assert err.startswith("error: ") and said in err and "Traceback" not in err, (args, err)
     assert {"recs": _snapshot(recs), "ds": _snapshot(ds)} == before and notes.read_text() == "mine"
-    # a folder of recordings may hold the dataset made from them
+    # a folder of recordings may hold the dataset made from them, and a dataset its records (validate looks there)
     assert main(["ingest", str(recs), "--out", str(recs / "dataset")]) == 0
     assert _snapshot(recs / "dataset")
+    for _ in range(2):  # and rebuilt there with --overwrite
+        assert main(["records", str(ds), "--out", str(ds / "records"), "--resolution", "16", "--overwrite"]) == 0
+    assert {k: v for k, v in _snapshot(ds).items() if not k.startswith("records/")} == before["ds"]
 
 
 def test_run_with_no_recording_done_removes_only_its_own_folders(tmp_path: Path) -> None:
