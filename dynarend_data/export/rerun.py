@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from dynarend_data.errors import ExportError
+from dynarend_data.errors import ExportError, OwnershipError
 from dynarend_data.export.common import ExportReport, checked_readers, keyframe_cloud
 from dynarend_data.geometry.pointcloud import Workspace
 from dynarend_data.io import apply_umask, locked_output
@@ -124,8 +124,6 @@ def export_rerun(dataset: Path, out: Path, *, episode: str | None = None, every:
 
 def _check_rrd(out: Path) -> None:
     """``--overwrite`` replaces an ``.rrd`` file only: not a folder, not any other file (a user's notes.txt)."""
-    from dynarend_data.errors import OwnershipError
-
     if out.is_dir():
         raise OwnershipError(f"{out}: is a folder; export --to rerun writes one .rrd file: choose another --out")
     try:

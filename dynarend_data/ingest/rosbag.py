@@ -277,13 +277,12 @@ def _check_monotonic(path: Path, topic: str, stamps: np.ndarray) -> None:
         bad = np.flatnonzero(np.diff(stamps) <= 0)
         if len(bad):
             i = int(bad[0])
-            zeros = int((stamps == 0).sum())
             if stamps[i + 1] == 0:  # the publisher did not fill header.stamp: no capture time to pair by
                 raise IngestError(
-                    f"{path}: topic {topic}: {zeros} of its {len(stamps)} messages have header stamp 0 (unset by the "
-                    f"publisher), so their capture times are unknown; expected stamps that increase. Re-record with "
-                    f"the driver filling header.stamp (or rewrite the stamps from the log times, if the transport "
-                    f"latency is known to be small)"
+                    f"{path}: topic {topic}: {int((stamps == 0).sum())} of its {len(stamps)} messages have header "
+                    f"stamp 0 (unset by the publisher), so their capture times are unknown; expected stamps that "
+                    f"increase. Re-record with the driver filling header.stamp (or rewrite the stamps from the log "
+                    f"times, if the transport latency is known to be small)"
                 )
             raise IngestError(
                 f"{path}: topic {topic}: header stamps must increase, but message {i + 1} is stamped "
@@ -291,14 +290,13 @@ def _check_monotonic(path: Path, topic: str, stamps: np.ndarray) -> None:
             )
 
 
-def _check_joint_stamps(path: Path, topic: str, idx: _Index, gripper: bool = False) -> None:
+def _check_joint_stamps(path: Path, topic: str, stamps: list[int], msgs: list[Any]) -> None:
     """The header stamps of a JointState topic must increase for each joint.
 
     Not across the topic: drivers that publish the arm and the gripper as separate messages stamp both with the same
     time (or interleave them), so only the messages that name a joint are ordered for that joint.
     """
     last: dict[str, tuple[int, int]] = {}
-    stamps, msgs = (idx.gripper_t, idx.gripper_msgs) if gripper else (idx.joint_t, idx.joint_msgs)
     for k, (stamp, m) in enumerate(zip(stamps, msgs)):
         for name in m.name:
             prev = last.get(str(name))
@@ -476,7 +474,7 @@ def _plan(path: Path, tmap: TopicMap, idx: _Index, opts: RosbagOptions) -> Sourc
     else:
         if not idx.joint_t:
             raise IngestError(f"{path}: no camera and no joint state messages: nothing to ingest")
-        _check_joint_stamps(path, robot_topic or "joint states", idx)
+        _check_joint_stamps(path, robot_topic or "joint states", idx.joint_t, idx.joint_msgs)
         ref_stamps = np.asarray(idx.joint_t, np.int64)
         ref_logs = np.asarray(idx.logs[robot_topic], np.int64) if robot_topic else ref_stamps
         # split publishers (arm, gripper) share stamps: one frame per stamp
@@ -544,7 +542,7 @@ def _plan(path: Path, tmap: TopicMap, idx: _Index, opts: RosbagOptions) -> Sourc
     # ---- robot state coverage
     joint_t = np.unique(np.asarray(idx.joint_t, np.int64))
     if len(joint_t):
-        _check_joint_stamps(path, robot_topic or "joint states", idx)
+        _check_joint_stamps(path, robot_topic or "joint states", idx.joint_t, idx.joint_msgs)
         keep &= (times >= joint_t[0] - tol_ns) & (times <= joint_t[-1] + tol_ns)
     if not keep.any():
         raise IngestError(_sync_failure(path, tol_ns, times, offsets_abs, joint_t))
@@ -880,7 +878,7 @@ def _robot_state(
         t = np.asarray(idx.joint_t, np.int64)
         names_all, tracks = _joint_tracks(path, topic, t, idx.joint_msgs) if idx.joint_msgs else ([], {})
         if idx.gripper_msgs:  # the gripper's own topic: the joints joint_states does not carry
-            _check_joint_stamps(path, r.gripper_joint_states or "", idx, gripper=True)
+            _check_joint_stamps(path, r.gripper_joint_states or "", idx.gripper_t, idx.gripper_msgs)
             gt_all = np.asarray(idx.gripper_t, np.int64)
             g_names, g_tracks = _joint_tracks(path, r.gripper_joint_states or "", gt_all, idx.gripper_msgs)
             added = [n for n in g_names if n not in tracks]

@@ -142,7 +142,7 @@ def episode_id_of(rec: Recording) -> str:
     return re.sub(r"[^A-Za-z0-9_.\-]", "_", raw).lstrip(".") or "episode"
 
 
-@locked_output("out", "dynarend ingest")
+@locked_output("out", "dynarend ingest", inputs=("sources",))
 def run_ingest(
     cfg: IngestConfig,
     sources: Sequence[Path],
@@ -160,12 +160,7 @@ def run_ingest(
 
     out = Path(out)
     recordings = find_recordings(sources)
-    from dynarend_data.io import check_apart
-
-    for source in sources:  # a folder of recordings may hold the dataset; a recording itself may not
-        check_apart(out, Path(source), inside_ok=Path(source).is_dir() and not detect(Path(source)))
     for rec in recordings:
-        check_apart(out, rec.path)
         if cfg.cameras is not None and rec.kind != "rlbench":  # it was ignored: every camera was kept, exit 0
             raise IngestError(f"{rec.path}: --cameras selects the cameras of RLBench episodes; this is a {rec.kind} "
                               f"recording: choose its cameras with a topic map (--topics MAP.yaml; --print-topics "

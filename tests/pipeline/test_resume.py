@@ -62,22 +62,21 @@ def test_sigkill_at_random_points_then_rerun_equals_an_uninterrupted_run(job_dir
 def test_ctrl_c_or_sigterm_to_the_driver_alone_stops_the_run_at_once(job_dir, reference, tmp_path):
     """``timeout -s INT 3 dynarend run ...`` signals the driver, not its workers: before, it printed "error:
     interrupted" and then waited on its workers for ever. Then the next run completes with the same records."""
-    out = tmp_path / "out"
     for sig, code in ((signal.SIGINT, 130), (signal.SIGTERM, 143)):
+        out = tmp_path / sig.name  # a fresh output each: the run has all its work ahead of it when signalled
         proc = _start(job_dir / "job.yaml", out)
         time.sleep(min(3.0, reference.report.seconds / 2 + 1.5))
-        if proc.poll() is not None:
-            continue  # this machine finished first: nothing to stop
+        assert proc.poll() is None, "the run ended before it could be signalled"
         t0 = time.monotonic()
         os.kill(proc.pid, sig)
         _, err = proc.communicate(timeout=30)
         # at once (0.2-0.3 s here), not after the running task (5.4 s here before; for ever with --force augment)
         assert proc.returncode == code and time.monotonic() - t0 < 3.0, (time.monotonic() - t0, err.decode())
         assert _wait_group_gone(proc.pid), "worker processes outlived the stopped driver"
-    proc = _start(job_dir / "job.yaml", out)
-    _, err = proc.communicate(timeout=300)
-    assert proc.returncode == 1, err.decode()  # the job's broken recording, as in an uninterrupted run
-    assert tree_bytes(out / "records") == tree_bytes(job_dir / "out" / "records")
+        proc = _start(job_dir / "job.yaml", out)
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 1, err.decode()  # the job's broken recording, as in an uninterrupted run
+        assert tree_bytes(out / "records") == tree_bytes(job_dir / "out" / "records")
 
 
 def test_killed_forced_augment_is_redone_by_the_next_run(job_dir, reference, tmp_path):
